@@ -1,0 +1,68 @@
+"""The one config system every command shares.
+
+Each command has a ConfigDict file in experiments/configs/ with named presets; the user picks one with
+`--config=experiments/configs/FILE.py:PRESET` (default: the CPU-sized 'tiny' preset) and overrides any
+field with `--config.a.b=value` (ml_collections config_flags). Plain flags (--task, --episodes, --seed,
+--out, --json, ...) cover the common choices and are copied into the config before validation.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from absl import flags
+from ml_collections import config_flags
+
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
+
+
+def define_config(name: str, preset: str = 'tiny'):
+  """Defines --config with the given file's preset as default; returns the flag holder."""
+  return config_flags.DEFINE_config_file(
+      'config', os.path.join(CONFIG_DIR, f'{name}.py') + f':{preset}',
+      f'ConfigDict file and preset (experiments/configs/{name}.py:tiny|gpu); override fields with '
+      '--config.x=y', lock_config=False)
+
+
+def apply_plain_flags(cfg, mapping: dict):
+  """Copy plain flags that the user set (value not None) into config fields (dotted paths)."""
+  for flag_value, path in mapping.items():
+    if flag_value is None:
+      continue
+    node = cfg
+    *parents, leaf = path.split('.')
+    for p in parents:
+      node = node[p]
+    node[leaf] = flag_value
+  return cfg
+
+
+def git_commit() -> str:
+  try:
+    here = os.path.dirname(os.path.abspath(__file__))
+    out = subprocess.run(['git', '-C', here, 'rev-parse', '--short', 'HEAD'], capture_output=True,
+                         text=True, timeout=5)
+    dirty = subprocess.run(['git', '-C', here, 'status', '--porcelain', '--untracked-files=no'],
+                           capture_output=True, text=True, timeout=5).stdout.strip()
+    return (out.stdout.strip() or 'unknown') + ('-dirty' if dirty else '')
+  except (OSError, subprocess.SubprocessError):
+    return 'unknown'
+
+
+def command_line() -> str:
+  return ' '.join(['python -m ' + os.path.basename(sys.argv[0]).removesuffix('.py')] + sys.argv[1:])
+
+
+def device_description() -> str:
+  import jax
+  d = jax.devices()
+  kinds = sorted({x.device_kind for x in d})
+  return f'{len(d)} x {"/".join(kinds)} ({jax.default_backend()})'
+
+
+def write_json(path: str, obj) -> None:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, 'w') as f:
+    json.dump(obj, f, indent=1, sort_keys=True)

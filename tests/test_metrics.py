@@ -1,0 +1,89 @@
+import numpy as np
+import pytest
+
+from cotdiff_jax.metrics import fid, stats
+
+
+def _spd(rng, d):
+  a = rng.normal(size=(d, d))
+  return a @ a.T + 0.5 * np.eye(d)
+
+
+def _sqrt_psd(m):
+  w, v = np.linalg.eigh(m)
+  return (v * np.sqrt(np.clip(w, 0, None))) @ v.T
+
+
+def test_frechet_distance_matches_closed_form_of_two_gaussians():
+  rng = np.random.default_rng(0)
+  d = 5
+  mu1, mu2 = rng.normal(size=d), rng.normal(size=d)
+  s1, s2 = _spd(rng, d), _spd(rng, d)
+  # Symmetric form of the trace term, computed through eigendecompositions rather than sqrtm.
+  r1 = _sqrt_psd(s1)
+  expected = np.sum((mu1 - mu2) ** 2) + np.trace(s1 + s2 - 2 * _sqrt_psd(r1 @ s2 @ r1))
+  assert fid.frechet_distance(mu1, s1, mu2, s2) == pytest.approx(expected, rel=1e-9)
+  # Diagonal case: |dmu|^2 + sum (sqrt a - sqrt b)^2.
+  a, b = np.array([1.0, 4.0, 9.0]), np.array([4.0, 4.0, 1.0])
+  got = fid.frechet_distance(np.zeros(3), np.diag(a), np.ones(3), np.diag(b))
+  assert got == pytest.approx(3.0 + 1.0 + 0.0 + 4.0, rel=1e-12)
+
+
+def test_fid_from_samples_approaches_closed_form_and_zero_for_identical_sets():
+  rng = np.random.default_rng(1)
+  n, d = 20000, 4
+  f1 = rng.normal(size=(n, d))
+  f2 = 2.0 * rng.normal(size=(n, d)) + np.array([1.0, 0.0, -1.0, 0.0])
+  value, n1, n2 = fid.fid_from_features(f1, f2)
+  assert (n1, n2) == (n, n)
+  assert value == pytest.approx(2.0 + 4 * (2.0 - 1.0) ** 2, abs=0.15)
+  same, _, _ = fid.fid_from_features(f1[:500], f1[:500])
+  assert abs(same) < 1e-6
+
+
+def test_fid_warns_when_rank_deficient_and_rejects_bad_input():
+  rng = np.random.default_rng(2)
+  with pytest.warns(UserWarning, match='rank-deficient'):
+    fid.fid_from_features(rng.normal(size=(8, 16)), rng.normal(size=(8, 16)))
+  with pytest.raises(ValueError, match='feature dims'):
+    fid.fid_from_features(rng.normal(size=(8, 3)), rng.normal(size=(8, 4)))
+
+
+def test_kid_near_zero_for_same_distribution_and_positive_when_shifted():
+  rng = np.random.default_rng(3)
+  d = 8
+  a, b = rng.normal(size=(600, d)), rng.normal(size=(600, d))
+  shifted = rng.normal(size=(600, d)) + 0.5
+  same_mean, same_std, size = fid.kid_from_features(a, b, num_subsets=20, subset_size=200)
+  shift_mean, shift_std, _ = fid.kid_from_features(a, shifted, num_subsets=20, subset_size=200)
+  assert size == 200
+  assert abs(same_mean) < 0.02
+  assert shift_mean > 0.1 and shift_mean > 10 * abs(same_mean)
+  # Unbiasedness: the estimate's mean over subsets straddles 0 for equal distributions.
+  assert abs(same_mean) < 3 * same_std + 1e-3
+  assert fid.kid_from_features(a, b, num_subsets=5, subset_size=50, seed=7) == \
+      fid.kid_from_features(a, b, num_subsets=5, subset_size=50, seed=7)
+
+
+def test_wilson_interval_known_values():
+  lo, hi = stats.wilson_interval(8, 10)
+  assert (lo, hi) == (pytest.approx(0.4902, abs=1e-4), pytest.approx(0.9433, abs=1e-4))
+  lo, hi = stats.wilson_interval(0, 10)
+  assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+  lo, hi = stats.wilson_interval(10, 10)
+  assert lo == pytest.approx(0.7225, abs=1e-4) and hi == 1.0
+  lo, hi = stats.wilson_interval(50, 100)
+  assert (lo, hi) == (pytest.approx(0.4038, abs=1e-4), pytest.approx(0.5962, abs=1e-4))
+  assert stats.wilson_interval(0, 0) == (0.0, 1.0)
+  with pytest.raises(ValueError):
+    stats.wilson_interval(11, 10)
+
+
+def test_mean_std_and_success_summary():
+  mean, std = stats.mean_std([0.5, 0.7, 0.9])
+  assert mean == pytest.approx(0.7) and std == pytest.approx(0.2)
+  assert np.isnan(stats.mean_std([0.3])[1])
+  s = stats.success_summary([8, 5, 2], [10, 10, 10])
+  assert s['mean'] == pytest.approx(0.5) and s['std'] == pytest.approx(0.3)
+  assert (s['wilson_low'], s['wilson_high']) == stats.wilson_interval(15, 30)
+  assert s['episodes'] == 30 and s['seeds'] == 3
