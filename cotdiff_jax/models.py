@@ -1,0 +1,245 @@
+"""Config -> modules, and the loss-ready apply helpers the training and evaluation code call.
+
+    models = make_models(cfg)               # cfg = experiments.configs.model.model_config(preset)
+    params = models.init(key)               # {'planner': ..., 'policy': ..., 'abstract': ...}
+    pp = params['planner']                  # one tree: vision, image_pool, prompt, align, mask_head, unet
+
+Planner (V, prompt encoder, S, D, E share one parameter tree; the top-level keys name the parts, so an
+optimiser can freeze or re-weight them with optax.multi_transform):
+    models.encode_prompt(pp, prompt) -> (prompt_tokens [B, L, D], prompt_mask bool [B, L])
+    models.condition(pp, x0, xi, prompt) -> Condition(z_align, prompt_tokens, prompt_mask)
+    models.align_apply(pp, x0, xi, prompt) -> z_align [B, Na, D]        (Na = V*h*w)
+    models.mask_logits(pp, z_align) -> f32 [B, V, h, w]
+    models.unet_apply(pp, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
+                      drop=None, train=False, rng=None) -> f32 [B, V, H, W, 3]
+    models.sample(pp, x0, xi, prompt, key, ...) -> subgoal f32 [B, V, H, W, 3] in [-1, 1]
+Policy and baseline (separate trees):
+    models.policy_apply(params['policy'], obs, subgoal) -> logits dict
+    models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
+    models.decode(logits) -> f32 [B, 6];  models.policy_loss(logits, action, symmetry_order, weight)
+
+Arrays: x0, xi, obs, subgoal, cond_frame: [B, V, H, W, 3], u8 (normalised inside) or float in [-1, 1];
+x_t f32 [B, V, H, W, 3]; t i32 [B] in [0, T); direction i32 [B] (0 forward, 1 backward);
+drop bool [B, 3] in guidance.COND_NAMES order (frame, align, prompt). `prompt` is a `Prompt`.
+With train=True and drop=None, unet_apply samples the condition dropout of cfg.diffusion.cond_dropout
+from rng (the classifier-free guidance training); with train=False nothing is dropped unless asked.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cotdiff_jax.diffusion import guidance, samplers, schedules
+from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, unet, vision
+from envs.tabletop import assets
+
+
+@struct.dataclass
+class Prompt:
+  tokens: jax.Array       # i32 [B, L]
+  img_ref: jax.Array      # i32 [B, L]
+  mask: jax.Array         # bool [B, L]
+  bank_images: jax.Array  # u8 [B, 1+K, V, H, W, 3]
+  bank_mask: jax.Array    # bool [B, 1+K]
+
+  @classmethod
+  def from_batch(cls, batch: dict, prefix: str = 'prompt_') -> 'Prompt':
+    """From a dict with prompt_tokens / prompt_img_ref / prompt_mask / bank_images / bank_mask."""
+    return cls(tokens=batch[prefix + 'tokens'], img_ref=batch[prefix + 'img_ref'],
+               mask=batch[prefix + 'mask'], bank_images=batch['bank_images'], bank_mask=batch['bank_mask'])
+
+
+@struct.dataclass
+class Condition:
+  z_align: jax.Array        # [B, Na, D]
+  prompt_tokens: jax.Array  # [B, L, D]
+  prompt_mask: jax.Array    # bool [B, L]
+
+
+class Planner(nn.Module):
+  """V + prompt encoder + S + D + E under one parameter tree (see the module docstring)."""
+  cfg: Any
+
+  def setup(self):
+    c = self.cfg
+    dt = layers.compute_dtype(c.dtype)
+    nv = len(c.views)
+    d = c.token_width
+    self.vision = vision.VisionEncoder(d, c.vision.patch, c.vision.depth, c.heads, nv, dt)
+    self.image_pool = prompt_lib.ImagePool(d, dt)
+    self.prompt = prompt_lib.PromptEncoder(c.vocab_size, d, c.prompt.depth, c.heads, c.prompt_len, dt)
+    self.align = alignment.TripleAlignment(c.align.fusion_depth, c.align.progress_depth,
+                                           c.align.cross_depth, c.heads, dt)
+    self.mask_head = mask_head.MaskHead(nv, vision.patch_grid(c.height, c.width, c.vision.patch),
+                                        c.mask_head.hidden, dt)
+    u = c.unet
+    self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
+                          u.frame_concat, u.stem, dt)
+    self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
+
+  def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
+    return policy.encode_prompt(self.vision, self.image_pool, self.prompt, self.cfg.prompt.max_images,
+                                tokens, img_ref, mask, bank_images, bank_mask)
+
+  def align_tokens(self, x0, xi, ptok, pmask):
+    return self.align(self.vision(x0), self.vision(xi), ptok, pmask)
+
+  def mask_logits(self, z_align):
+    return self.mask_head(z_align)
+
+  def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop):
+    b = x_t.shape[0]
+    chex.assert_shape(drop, (b, len(guidance.COND_NAMES)))
+    seg = self.context_segment.astype(z_align.dtype)
+    ctx = jnp.concatenate([z_align + seg[0], ptok.astype(z_align.dtype) + seg[1]], 1)
+    na = z_align.shape[1]
+    ctx_mask = jnp.concatenate([jnp.broadcast_to(~drop[:, 1:2], (b, na)), pmask & ~drop[:, 2:3]], 1)
+    return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0])
+
+  def __call__(self, x0, xi, x_t, t, direction, tokens, img_ref, mask, bank_images, bank_mask):
+    """Touches every part once (used by init)."""
+    ptok = self.encode_prompt(tokens, img_ref, mask, bank_images, bank_mask)
+    za = self.align_tokens(x0, xi, ptok, mask)
+    drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
+    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, mask, direction, drop)
+
+
+@dataclasses.dataclass(frozen=True)
+class Models:
+  cfg: Any
+  planner: Planner
+  policy: policy.GoalPolicy
+  abstract: policy.AbstractPlanner
+  schedule: schedules.Schedule
+  layout: dict
+
+  # ----- init -----
+  def dummy_inputs(self, batch: int = 1):
+    c = self.cfg
+    v, h, w = len(c.views), c.height, c.width
+    img = jnp.zeros((batch, v, h, w, 3), jnp.uint8)
+    k = 2
+    prompt = Prompt(tokens=jnp.ones((batch, c.prompt_len), jnp.int32),
+                    img_ref=jnp.zeros((batch, c.prompt_len), jnp.int32),
+                    mask=jnp.ones((batch, c.prompt_len), bool),
+                    bank_images=jnp.zeros((batch, k, v, h, w, 3), jnp.uint8),
+                    bank_mask=jnp.ones((batch, k), bool))
+    return img, prompt
+
+  def init_planner(self, key):
+    img, p = self.dummy_inputs()
+    x_t = jnp.zeros(img.shape, jnp.float32)
+    t = jnp.zeros((1,), jnp.int32)
+    return self.planner.init(key, img, img, x_t, t, t, p.tokens, p.img_ref, p.mask, p.bank_images,
+                             p.bank_mask)['params']
+
+  def init_policy(self, key):
+    img, _ = self.dummy_inputs()
+    return self.policy.init(key, img, img)['params']
+
+  def init_abstract(self, key):
+    img, p = self.dummy_inputs()
+    return self.abstract.init(key, img, p.tokens, p.img_ref, p.mask, p.bank_images, p.bank_mask)['params']
+
+  def init(self, key):
+    k1, k2, k3 = jax.random.split(key, 3)
+    return {'planner': self.init_planner(k1), 'policy': self.init_policy(k2),
+            'abstract': self.init_abstract(k3)}
+
+  # ----- planner -----
+  def _apply(self, params, *args, method):
+    return self.planner.apply({'params': params}, *args, method=method)
+
+  def encode_prompt(self, params, prompt: Prompt):
+    tok = self._apply(params, prompt.tokens, prompt.img_ref, prompt.mask, prompt.bank_images,
+                      prompt.bank_mask, method=Planner.encode_prompt)
+    return tok, prompt.mask
+
+  def condition(self, params, x0, xi, prompt: Prompt) -> Condition:
+    ptok, pmask = self.encode_prompt(params, prompt)
+    za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask)
+
+  def align_apply(self, params, x0, xi, prompt: Prompt):
+    return self.condition(params, x0, xi, prompt).z_align
+
+  def mask_logits(self, params, z_align):
+    return self._apply(params, z_align, method=Planner.mask_logits)
+
+  def unet_apply(self, params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
+                 drop=None, train: bool = False, rng=None):
+    b = x_t.shape[0]
+    if drop is None:
+      if train:
+        if rng is None:
+          raise ValueError('unet_apply(train=True, drop=None) needs rng for the condition dropout')
+        drop = guidance.sample_cond_drop(rng, b, self.cfg.diffusion.cond_dropout)
+      else:
+        drop = jnp.zeros((b, len(guidance.COND_NAMES)), bool)
+    direction = jnp.broadcast_to(jnp.asarray(direction, jnp.int32), (b,))
+    return self._apply(params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction, drop,
+                       method=Planner.denoise)
+
+  def denoiser(self, params, cond: Condition, cond_frame, direction=0):
+    """model_fn(x_t, t, drop) for guidance.guided: the conditions tiled to the guided batch size."""
+    b = cond_frame.shape[0]
+
+    def fn(x_t, t, drop):
+      reps = x_t.shape[0] // b
+      tile = lambda a: jnp.concatenate([a] * reps, 0)
+      return self.unet_apply(params, x_t, t, tile(cond_frame), tile(cond.z_align), tile(cond.prompt_tokens),
+                             tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop)
+    return fn
+
+  def sample(self, params, x0, xi, prompt: Prompt, key, direction: int = 0, steps: int | None = None,
+             eta: float | None = None, weights=None, levels=None, return_x0s: bool = False):
+    """One subgoal: DDIM from noise, conditioned on (x0, xi, prompt), guided passes batched."""
+    d = self.cfg.diffusion
+    cond = self.condition(params, x0, xi, prompt)
+    levels = d.guidance_levels if levels is None else levels
+    weights = d.guidance_weights if weights is None else weights
+    model_fn = guidance.guided(self.denoiser(params, cond, xi, direction),
+                               guidance.drop_patterns(levels), jnp.asarray(weights, jnp.float32))
+    k_noise, k_sample = jax.random.split(key)
+    x_T = jax.random.normal(k_noise, xi.shape, jnp.float32)
+    return samplers.ddim_sample(model_fn, self.schedule, x_T, k_sample, steps or d.sample_steps,
+                                d.eta if eta is None else eta, d.prediction, d.clip_x0, return_x0s)
+
+  # ----- policy and baseline -----
+  def policy_apply(self, params, obs, subgoal):
+    return self.policy.apply({'params': params}, obs, subgoal)
+
+  def abstract_apply(self, params, obs, prompt: Prompt):
+    return self.abstract.apply({'params': params}, obs, prompt.tokens, prompt.img_ref, prompt.mask,
+                               prompt.bank_images, prompt.bank_mask)
+
+  def decode(self, logits):
+    return policy.decode(logits, self.layout)
+
+  def policy_loss(self, logits, action, symmetry_order, weight=None):
+    return policy.policy_loss(logits, action, symmetry_order, self.layout, weight)
+
+
+def to_uint8(images):
+  """[-1, 1] floats -> u8 [0, 255] (the env's image format)."""
+  return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
+
+
+def make_models(cfg) -> Models:
+  dt = layers.compute_dtype(cfg.dtype)
+  nv = len(cfg.views)
+  p = cfg.policy
+  a = cfg.abstract
+  pol = policy.GoalPolicy(nv, tuple(p.conv_widths), p.conv_out, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt)
+  abstract = policy.AbstractPlanner(
+      nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
+      a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt)
+  return Models(cfg=cfg, planner=Planner(cfg), policy=pol, abstract=abstract,
+                schedule=schedules.make_schedule(cfg.diffusion.schedule, cfg.diffusion.num_steps),
+                layout=policy.bin_layout(p, assets.WORKSPACE_X, assets.WORKSPACE_Y))

@@ -1,0 +1,108 @@
+"""Building blocks shared by every model: attention blocks, embeddings, dtype handling.
+
+Conventions: tokens are [B, N, D]; a key mask is bool [B, Nk] (True = real token). Blocks are pre-LayerNorm
+residual. `dtype` is the compute dtype (float32 or bfloat16); parameters are always float32.
+"""
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16}
+
+
+def compute_dtype(name: str):
+  if name not in DTYPES:
+    raise ValueError(f'dtype must be one of {tuple(DTYPES)}, got {name!r}')
+  return DTYPES[name]
+
+
+def attention_mask(key_mask):
+  """bool [B, Nk] -> [B, 1, 1, Nk], broadcast over heads and queries (what flax attention expects)."""
+  return key_mask[:, None, None, :]
+
+
+def sinusoidal_embedding(t, dim: int, max_period: float = 10000.0):
+  """f32 [B, dim] sinusoidal features of (possibly non-integer) timesteps t [B]."""
+  half = dim // 2
+  freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+  args = jnp.asarray(t, jnp.float32)[:, None] * freqs[None]
+  return jnp.concatenate([jnp.cos(args), jnp.sin(args)], -1)
+
+
+class Mlp(nn.Module):
+  hidden: int
+  out: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    x = nn.Dense(self.hidden, dtype=self.dtype)(x)
+    x = nn.gelu(x)
+    return nn.Dense(self.out, dtype=self.dtype)(x)
+
+
+class SelfAttentionBlock(nn.Module):
+  """x [B, N, D], key_mask bool [B, N] or None -> [B, N, D]. Masked keys are never attended to."""
+  heads: int
+  mlp_ratio: int = 4
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, key_mask=None):
+    d = x.shape[-1]
+    mask = None if key_mask is None else attention_mask(key_mask)
+    h = nn.LayerNorm(dtype=self.dtype)(x)
+    x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads, dtype=self.dtype)(h, h, mask=mask)
+    h = nn.LayerNorm(dtype=self.dtype)(x)
+    return x + Mlp(d * self.mlp_ratio, d, self.dtype)(h)
+
+
+class CrossAttentionBlock(nn.Module):
+  """Queries q [B, Nq, D] attend to kv [B, Nk, Dk] (key mask [B, Nk] or None) -> [B, Nq, D]."""
+  heads: int
+  mlp_ratio: int = 4
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, q, kv, key_mask=None):
+    d = q.shape[-1]
+    mask = None if key_mask is None else attention_mask(key_mask)
+    hq = nn.LayerNorm(dtype=self.dtype)(q)
+    hk = nn.LayerNorm(dtype=self.dtype)(kv)
+    q = q + nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=d, out_features=d,
+                                            dtype=self.dtype)(hq, hk, mask=mask)
+    h = nn.LayerNorm(dtype=self.dtype)(q)
+    return q + Mlp(d * self.mlp_ratio, d, self.dtype)(h)
+
+
+class Fusion(nn.Module):
+  """A stack of `depth` self-attention blocks and a final LayerNorm (the paper's 'fusion module')."""
+  depth: int
+  heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, key_mask=None):
+    for _ in range(self.depth):
+      x = SelfAttentionBlock(self.heads, dtype=self.dtype)(x, key_mask)
+    return nn.LayerNorm(dtype=self.dtype)(x)
+
+
+def zero_padding(x, mask):
+  """Zero the tokens of padded positions, so nothing downstream can read them even without a mask."""
+  return jnp.where(mask[..., None], x, jnp.zeros((), x.dtype))
+
+
+def to_unit_range(images):
+  """u8 images in [0, 255] -> f32 [-1, 1]; float images are taken as already in [-1, 1]."""
+  if jnp.issubdtype(images.dtype, jnp.integer):
+    return images.astype(jnp.float32) / 127.5 - 1.0
+  return images.astype(jnp.float32)
+
+
+def num_params(tree) -> int:
+  return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))

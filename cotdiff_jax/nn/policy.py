@@ -1,0 +1,203 @@
+"""F: the goal-conditioned policy, and the abstract-planner baseline (VIMA-style), sharing one action head.
+
+Action (envs/tabletop/tasks/base.py): f32 [6] = (x0, y0, yaw0, x1, y1, yaw1); pick-place turns the
+object by yaw1 - yaw0; push ignores the yaws.
+
+Head: discretised bins, one categorical per coordinate (logits dict, each f32 [B, n]):
+  x0, x1: cfg bins_x (default 50) over assets.WORKSPACE_X; y0, y1: bins_y (100) over WORKSPACE_Y;
+  yaw0, yaw1: bins_yaw (36) over [-pi, pi). Bin k covers [lo + k*step, lo + (k+1)*step); decode takes
+  each argmax's bin centre.
+Yaw symmetry: an object of symmetry order n looks the same after a turn of 2*pi/n, so the yaw target is
+spread evenly over the bins of yaw + k*2*pi/n, k < n (soft cross-entropy). Choosing any of these for
+yaw0 and independently for yaw1 changes yaw1 - yaw0 by a multiple of the period: the same result.
+Order 0 (round, or push primitives where yaws are ignored) gives the yaw terms zero weight.
+
+GoalPolicy(obs, subgoal): obs and subgoal u8 [B, V, H, W, 3], stacked along channels per view (their
+difference is what the policy must act on), a strided conv torso shared over views, flattened, an MLP.
+AbstractPlanner(obs, prompt): the planner's encoder classes (V, prompt encoder, a fusion transformer)
+with a learned readout token, then the same ActionHead; no subgoal images.
+"""
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cotdiff_jax.nn import layers, prompt as prompt_lib, vision
+
+ACTION_KEYS = ('x0', 'y0', 'yaw0', 'x1', 'y1', 'yaw1')
+MAX_SYMMETRY = 6  # assets.SYMMETRY_ORDER.max(); orders above it are treated as this
+
+
+def bin_layout(cfg_policy, workspace_x, workspace_y):
+  """{key: (lo, hi, n)} for every action coordinate."""
+  yaw = (-jnp.pi, jnp.pi, cfg_policy.bins_yaw)
+  return {'x0': (*workspace_x, cfg_policy.bins_x), 'x1': (*workspace_x, cfg_policy.bins_x),
+          'y0': (*workspace_y, cfg_policy.bins_y), 'y1': (*workspace_y, cfg_policy.bins_y),
+          'yaw0': yaw, 'yaw1': yaw}
+
+
+def to_bin(value, lo, hi, n):
+  idx = jnp.floor((value - lo) / (hi - lo) * n).astype(jnp.int32)
+  return jnp.clip(idx, 0, n - 1)
+
+
+def bin_centre(idx, lo, hi, n):
+  return lo + (idx.astype(jnp.float32) + 0.5) * (hi - lo) / n
+
+
+def yaw_target(yaw, symmetry_order, n: int):
+  """f32 [B, n] soft target over yaw bins: mass spread over all symmetry-equivalent yaws."""
+  order = jnp.clip(symmetry_order, 1, MAX_SYMMETRY)
+  period = 2 * jnp.pi / order
+  target = jnp.zeros(yaw.shape + (n,), jnp.float32)
+  for k in range(MAX_SYMMETRY):
+    a = layers_wrap(yaw + k * period)
+    onehot = jax.nn.one_hot(to_bin(a, -jnp.pi, jnp.pi, n), n)
+    target = target + jnp.where((k < order)[..., None], onehot, 0.0)
+  return target / target.sum(-1, keepdims=True)
+
+
+def layers_wrap(a):
+  return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+class ActionHead(nn.Module):
+  bins_x: int
+  bins_y: int
+  bins_yaw: int
+  hidden: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, feat):
+    x = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(feat)))
+    sizes = {'x0': self.bins_x, 'y0': self.bins_y, 'yaw0': self.bins_yaw,
+             'x1': self.bins_x, 'y1': self.bins_y, 'yaw1': self.bins_yaw}
+    return {k: nn.Dense(n, dtype=self.dtype, name=k)(x).astype(jnp.float32) for k, n in sizes.items()}
+
+
+class ConvTorso(nn.Module):
+  """[B, H, W, C] f32 -> [B, F] flattened features of a stride-2^len(widths) map (keeps positions)."""
+  widths: tuple[int, ...]
+  out_channels: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    for w in self.widths:
+      x = nn.Conv(w, (3, 3), strides=(2, 2), dtype=self.dtype)(x)
+      x = nn.gelu(nn.GroupNorm(min(8, w), dtype=self.dtype)(x))
+    x = nn.Conv(self.out_channels, (1, 1), dtype=self.dtype)(x)
+    return x.reshape(x.shape[0], -1)
+
+
+class GoalPolicy(nn.Module):
+  num_views: int
+  conv_widths: tuple[int, ...]
+  conv_out: int
+  hidden: int
+  bins_x: int
+  bins_y: int
+  bins_yaw: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, obs, subgoal):
+    chex.assert_equal_shape([obs, subgoal])
+    b, v, hh, ww, _ = obs.shape
+    chex.assert_equal(v, self.num_views)
+    x = jnp.concatenate([layers.to_unit_range(obs), layers.to_unit_range(subgoal)], -1)
+    x = x.reshape(b * v, hh, ww, 6).astype(self.dtype)
+    f = ConvTorso(tuple(self.conv_widths), self.conv_out, self.dtype)(x).reshape(b, -1)
+    f = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(f))
+    f = f + layers.Mlp(self.hidden, self.hidden, self.dtype)(nn.LayerNorm(dtype=self.dtype)(f))
+    return ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype)(f)
+
+
+def policy_loss(logits, action, symmetry_order, layout, weight=None):
+  """Mean over the batch of the summed per-coordinate cross-entropies.
+
+  logits: dict of f32 [B, n]; action f32 [B, 6]; symmetry_order i32 [B] (assets.SYMMETRY_ORDER of the
+  moved object; 0 = yaw does not matter); layout from `bin_layout`; weight f32 [B] or None.
+  Returns (loss, metrics dict).
+  """
+  chex.assert_shape(action, (None, 6))
+  b = action.shape[0]
+  weight = jnp.ones((b,), jnp.float32) if weight is None else weight.astype(jnp.float32)
+  yaw_w = (symmetry_order != 0).astype(jnp.float32)
+  total, metrics = 0.0, {}
+  for i, k in enumerate(ACTION_KEYS):
+    lo, hi, n = layout[k]
+    logp = jax.nn.log_softmax(logits[k], -1)
+    if k.startswith('yaw'):
+      target = yaw_target(action[:, i], symmetry_order, n)
+      w = weight * yaw_w
+    else:
+      target = jax.nn.one_hot(to_bin(action[:, i], lo, hi, n), n)
+      w = weight
+    ce = -(target * logp).sum(-1)
+    term = (ce * w).sum() / jnp.maximum(w.sum(), 1.0)
+    metrics[f'ce_{k}'] = term
+    total = total + term
+  metrics['loss'] = total
+  return total, metrics
+
+
+def decode(logits, layout):
+  """logits dict -> action f32 [B, 6] (argmax bin centres, action key order)."""
+  cols = [bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS]
+  return jnp.stack(cols, -1)
+
+
+class AbstractPlanner(nn.Module):
+  """(obs, prompt) -> action logits, without subgoal images (the paper's VIMA-style baseline)."""
+  num_views: int
+  vocab_size: int
+  prompt_len: int
+  width: int
+  patch: int
+  vision_depth: int
+  prompt_depth: int
+  fusion_depth: int
+  heads: int
+  max_images: int
+  hidden: int
+  bins_x: int
+  bins_y: int
+  bins_yaw: int
+  dtype: jnp.dtype = jnp.float32
+
+  def setup(self):
+    self.vision = vision.VisionEncoder(self.width, self.patch, self.vision_depth, self.heads,
+                                       self.num_views, self.dtype)
+    self.image_pool = prompt_lib.ImagePool(self.width, self.dtype)
+    self.prompt = prompt_lib.PromptEncoder(self.vocab_size, self.width, self.prompt_depth, self.heads,
+                                           self.prompt_len, self.dtype)
+    self.fusion = layers.Fusion(self.fusion_depth, self.heads, self.dtype)
+    self.readout = self.param('readout', nn.initializers.normal(0.02), (1, 1, self.width), jnp.float32)
+    self.head = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype)
+
+  def __call__(self, obs, tokens, img_ref, mask, bank_images, bank_mask):
+    p = encode_prompt(self.vision, self.image_pool, self.prompt, self.max_images,
+                      tokens, img_ref, mask, bank_images, bank_mask)
+    vo = self.vision(obs)
+    b = obs.shape[0]
+    r = jnp.broadcast_to(self.readout, (b, 1, self.width)).astype(vo.dtype)
+    x = jnp.concatenate([r, vo, p], 1)
+    m = jnp.concatenate([jnp.ones((b, 1 + vo.shape[1]), bool), mask], 1)
+    x = self.fusion(x, m)
+    return self.head(x[:, 0])
+
+
+def encode_prompt(vision_enc, image_pool, prompt_enc, max_images, tokens, img_ref, mask, bank_images,
+                  bank_mask):
+  """Batched prompt arrays -> tokens [B, L, D] (padded positions zero). Shared by planner and baseline."""
+  chex.assert_rank([tokens, img_ref, mask], 2)
+  chex.assert_rank(bank_images, 6)
+  pos, valid, imgs = jax.vmap(prompt_lib.gather_prompt_images, in_axes=(0, 0, 0, 0, 0, None))(
+      tokens, img_ref, mask, bank_images, bank_mask, max_images)
+  b, m = pos.shape
+  feat = image_pool(vision_enc(imgs.reshape(b * m, *imgs.shape[2:])))
+  return prompt_enc(tokens, mask, feat.reshape(b, m, -1), pos, valid)

@@ -1,0 +1,160 @@
+"""E: the frame-concat conditional denoising UNet (paper Sec. 3.3).
+
+Call (all batched over B; V views, H x W pixels):
+  x_t        f32 [B, V, H, W, 3]   noisy target frame, [-1, 1] scale
+  t          i32 [B]               diffusion step index in [0, T)
+  cond_frame f32 [B, V, H, W, 3]   conditioning frame in [-1, 1] (x_i forward, x_{i+1} backward)
+  context    [B, Nc, Dc]           condition tokens: [z_align (Na); prompt (L)]
+  context_mask bool [B, Nc]        True = visible (padding and dropped conditions are False)
+  direction  i32 [B]               0 = forward (x_i -> x_{i+1}), 1 = backward (x_{i+1} -> x_i)
+  drop_frame bool [B]              classifier-free guidance: blank the concatenated frame
+-> prediction f32 [B, V, H, W, 3] (eps or v, per the diffusion config).
+
+Views: every view is a separate image through the same convolutions (views folded into the batch, a
+learned view embedding joins the time embedding), and the attention levels attend over all views'
+pixels jointly, so top and front views of one subgoal stay consistent at little cost.
+Frame concat (cfg.unet.frame_concat): the conditioning frame is concatenated with x_t along channels
+(6 input channels); switched off (3 input channels), the frame reaches E only through its tokens in
+z_align (S cross-attends to V(x_i)). Nothing else changes with the switch.
+A space-to-depth stem (cfg.unet.stem) trades full-resolution convolutions for channels: it is what
+keeps the default model near 1.5 GFLOP per forward at 64x128 x 2 views.
+A learned null token is always visible in the context, so dropping every condition leaves attention
+well defined (the unconditional branch of guidance).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import chex
+import flax.linen as nn
+import jax.numpy as jnp
+
+from cotdiff_jax.nn import layers
+
+
+def _groups(ch: int) -> int:
+  for g in (8, 4, 2, 1):
+    if ch % g == 0:
+      return g
+  return 1
+
+
+class ResBlock(nn.Module):
+  out: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, temb):
+    h = nn.silu(nn.GroupNorm(_groups(x.shape[-1]), dtype=self.dtype)(x))
+    h = nn.Conv(self.out, (3, 3), dtype=self.dtype)(h)
+    # FiLM-style scale and shift from the time/direction/view embedding.
+    ss = nn.Dense(2 * self.out, dtype=self.dtype)(nn.silu(temb))[:, None, None, :]
+    scale, shift = jnp.split(ss, 2, -1)
+    h = nn.GroupNorm(_groups(self.out), dtype=self.dtype)(h) * (1 + scale) + shift
+    h = nn.Conv(self.out, (3, 3), dtype=self.dtype, kernel_init=nn.initializers.zeros)(nn.silu(h))
+    if x.shape[-1] != self.out:
+      x = nn.Conv(self.out, (1, 1), dtype=self.dtype, name='skip')(x)
+    return x + h
+
+
+class AttnBlock(nn.Module):
+  """Joint self-attention over all views' pixels, then cross-attention to the condition tokens."""
+  heads: int
+  num_views: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, context, context_mask):
+    bv, h, w, c = x.shape
+    b = bv // self.num_views
+    tok = x.reshape(b, self.num_views * h * w, c)
+    tok = layers.SelfAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok)
+    tok = layers.CrossAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok, context, context_mask)
+    return tok.reshape(bv, h, w, c)
+
+
+def space_to_depth(x, s: int):
+  if s == 1:
+    return x
+  b, h, w, c = x.shape
+  x = x.reshape(b, h // s, s, w // s, s, c).transpose(0, 1, 3, 2, 4, 5)
+  return x.reshape(b, h // s, w // s, s * s * c)
+
+
+def depth_to_space(x, s: int):
+  if s == 1:
+    return x
+  b, h, w, c = x.shape
+  x = x.reshape(b, h, w, s, s, c // (s * s)).transpose(0, 1, 3, 2, 4, 5)
+  return x.reshape(b, h * s, w * s, c // (s * s))
+
+
+class UNet(nn.Module):
+  base: int
+  mults: Sequence[int]
+  num_res: int
+  attn_levels: Sequence[int]  # level indices (0 = after the stem) with attention blocks
+  heads: int
+  num_views: int
+  frame_concat: bool
+  stem: int = 2               # space-to-depth factor of the input (1 = none)
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame):
+    chex.assert_rank(x_t, 5)
+    b, v, hh, ww, c = x_t.shape
+    chex.assert_equal(v, self.num_views)
+    chex.assert_shape([t, direction, drop_frame], (b,))
+    chex.assert_shape(context_mask, (b, context.shape[1]))
+    inp = x_t.astype(self.dtype)
+    if self.frame_concat:
+      chex.assert_equal_shape([x_t, cond_frame])
+      frame = jnp.where(drop_frame[:, None, None, None, None], 0.0, cond_frame).astype(self.dtype)
+      inp = jnp.concatenate([inp, frame], -1)
+    h = space_to_depth(inp.reshape(b * v, hh, ww, inp.shape[-1]), self.stem)
+
+    tdim = 4 * self.base
+    temb = layers.sinusoidal_embedding(t, self.base)
+    temb = layers.Mlp(tdim, tdim, self.dtype, name='time_mlp')(temb.astype(self.dtype))
+    temb = temb + nn.Embed(2, tdim, dtype=self.dtype, name='direction_embed')(direction)
+    temb = jnp.repeat(temb, v, axis=0)  # [B*V, tdim], view-major inside each example
+    temb = temb + jnp.tile(nn.Embed(v, tdim, dtype=self.dtype, name='view_embed')(jnp.arange(v)), (b, 1))
+
+    null = self.param('null_token', nn.initializers.normal(0.02), (1, 1, context.shape[-1]), jnp.float32)
+    ctx = jnp.concatenate([jnp.broadcast_to(null, (b, 1, context.shape[-1])).astype(self.dtype),
+                           context.astype(self.dtype)], 1)
+    ctx_mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask], 1)
+
+    def attn(x, name):
+      return AttnBlock(self.heads, v, self.dtype, name=name)(x, ctx, ctx_mask)
+
+    h = nn.Conv(self.base, (3, 3), dtype=self.dtype, name='conv_in')(h)
+    skips = []
+    for lvl, m in enumerate(self.mults):
+      for r in range(self.num_res):
+        h = ResBlock(self.base * m, self.dtype, name=f'down_{lvl}_{r}')(h, temb)
+        if lvl in self.attn_levels:
+          h = attn(h, f'down_attn_{lvl}_{r}')
+      skips.append(h)
+      if lvl < len(self.mults) - 1:
+        h = nn.Conv(h.shape[-1], (3, 3), strides=(2, 2), dtype=self.dtype, name=f'downsample_{lvl}')(h)
+    h = ResBlock(h.shape[-1], self.dtype, name='mid_0')(h, temb)
+    h = attn(h, 'mid_attn')
+    h = ResBlock(h.shape[-1], self.dtype, name='mid_1')(h, temb)
+    for lvl in reversed(range(len(self.mults))):
+      m = self.mults[lvl]
+      if lvl < len(self.mults) - 1:
+        # Nearest upsampling without a conv: the ResBlock after the skip concat does the mixing, and a
+        # conv at the finer resolution with the coarser width would be the UNet's costliest layer.
+        h = jnp.repeat(jnp.repeat(h, 2, axis=1), 2, axis=2)
+      h = jnp.concatenate([h, skips[lvl]], -1)
+      for r in range(self.num_res):
+        h = ResBlock(self.base * m, self.dtype, name=f'up_{lvl}_{r}')(h, temb)
+        if lvl in self.attn_levels:
+          h = attn(h, f'up_attn_{lvl}_{r}')
+    h = nn.silu(nn.GroupNorm(_groups(h.shape[-1]), dtype=self.dtype, name='norm_out')(h))
+    h = nn.Conv(3 * self.stem * self.stem, (3, 3), dtype=self.dtype, name='conv_out',
+                kernel_init=nn.initializers.zeros)(h)
+    out = depth_to_space(h, self.stem).reshape(b, v, hh, ww, 3)
+    return out.astype(jnp.float32)

@@ -1,0 +1,58 @@
+"""V: the shared vision encoder (x_0, x_i and prompt images all go through the same parameters).
+
+images [B, V, H, W, 3] (u8 in [0, 255], or float already in [-1, 1]) -> patch tokens [B, V*h*w, D] with
+h = H / patch, w = W / patch, in (view, row, col) order, so token v*h*w + r*w + c is patch (r, c) of
+view v. Views get their own learned position and view embeddings; a few self-attention blocks over all
+views' tokens jointly let the top and front views inform each other.
+"""
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax.numpy as jnp
+
+from cotdiff_jax.nn import layers
+
+
+class VisionEncoder(nn.Module):
+  width: int
+  patch: int
+  depth: int
+  heads: int
+  num_views: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, images):
+    chex.assert_rank(images, 5)
+    b, v, hh, ww, c = images.shape
+    chex.assert_equal(v, self.num_views)
+    chex.assert_equal(c, 3)
+    p = self.patch
+    if hh % p or ww % p:
+      raise ValueError(f'image {hh}x{ww} is not a multiple of patch {p}')
+    x = layers.to_unit_range(images).reshape(b * v, hh, ww, 3).astype(self.dtype)
+    # A small stride-1 conv before patchifying sees edges across patch borders (object outlines matter
+    # more here than textures), at little cost.
+    x = nn.Conv(max(self.width // 8, 8), (3, 3), dtype=self.dtype, name='stem')(x)
+    x = nn.gelu(x)
+    x = nn.Conv(self.width, (p, p), strides=(p, p), padding='VALID', dtype=self.dtype, name='patchify')(x)
+    h, w = hh // p, ww // p
+    x = x.reshape(b, v, h * w, self.width)
+    pos = self.param('pos_embed', nn.initializers.normal(0.02), (1, v, h * w, self.width), jnp.float32)
+    view = self.param('view_embed', nn.initializers.normal(0.02), (1, v, 1, self.width), jnp.float32)
+    x = (x + pos.astype(self.dtype) + view.astype(self.dtype)).reshape(b, v * h * w, self.width)
+    for _ in range(self.depth):
+      x = layers.SelfAttentionBlock(self.heads, dtype=self.dtype)(x)
+    return nn.LayerNorm(dtype=self.dtype, name='out_norm')(x)
+
+
+def patch_grid(height: int, width: int, patch: int) -> tuple[int, int]:
+  return height // patch, width // patch
+
+
+def pool_mask(pixel_mask, patch: int):
+  """Fraction of changed pixels per patch: bool [..., V, H, W] -> f32 [..., V, H/patch, W/patch]."""
+  *lead, hh, ww = pixel_mask.shape
+  m = pixel_mask.astype(jnp.float32).reshape(*lead, hh // patch, patch, ww // patch, patch)
+  return m.mean(axis=(-3, -1))

@@ -1,0 +1,153 @@
+"""Model configs: `model_config(preset)` with presets
+
+  'tiny'  CPU tests and smoke training (32x64 images, width 32; trains in minutes on a laptop CPU).
+  'gpu'   the DEFAULT planner (alias 'default'): trained on one GPU and evaluated closed-loop on a 2-core
+          CPU, so its UNet stays near 1 GFLOP per forward at 64x128 x 2 views and every model stays under
+          ~3M parameters (a full train state, ~16 bytes/param, well under 50 MB).
+
+Image size and views must match the env config the data was made with (the training code checks).
+`validate_model_config` raises ValueError naming the field and its allowed range.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+from envs.tabletop import prompts
+
+PRESETS = ('tiny', 'gpu', 'default')
+CONDITIONS = ('frame', 'align', 'prompt')
+
+
+def _base() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.views = ('top', 'front')
+  c.height, c.width = 64, 128
+  c.prompt_len = 32
+  c.vocab_size = prompts.vocab_size()
+  c.dtype = 'float32'            # compute dtype ('float32' or 'bfloat16'); parameters stay float32
+  c.token_width = 96             # D: width of V's tokens, prompt tokens and z_align
+  c.heads = 4
+  c.vision = ml_collections.ConfigDict(dict(patch=8, depth=1))
+  c.prompt = ml_collections.ConfigDict(dict(depth=1, max_images=8))
+  c.align = ml_collections.ConfigDict(dict(fusion_depth=1, progress_depth=1, cross_depth=1))
+  c.mask_head = ml_collections.ConfigDict(dict(hidden=96))
+  c.unet = ml_collections.ConfigDict(dict(
+      base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2))
+  c.diffusion = ml_collections.ConfigDict(dict(
+      schedule='cosine', num_steps=1000, prediction='v', bidirectional=True,
+      # Condition dropout for classifier-free guidance: independent drop probability per condition,
+      # plus 'all' (every condition at once, the unconditional branch).
+      cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
+      # Guidance: nested drop levels (most dropped first, last = none) and one weight per step between
+      # levels (see cotdiff_jax/diffusion/guidance.py). All weights 1 = no guidance.
+      guidance_levels=(('frame', 'align', 'prompt'), ('align', 'prompt'), ()),
+      guidance_weights=(1.0, 2.0),
+      sample_steps=15, eta=0.0, clip_x0=True,
+  ))
+  c.policy = ml_collections.ConfigDict(dict(
+      conv_widths=(32, 64, 64, 64), conv_out=16, hidden=256, bins_x=50, bins_y=100, bins_yaw=36))
+  c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3))
+  return c
+
+
+def model_config(preset: str = 'gpu') -> ml_collections.ConfigDict:
+  if preset not in PRESETS:
+    raise ValueError(f'model preset must be one of {PRESETS}, got {preset!r}')
+  c = _base()
+  c.preset = 'gpu' if preset == 'default' else preset
+  if c.preset == 'tiny':
+    c.height, c.width = 32, 64
+    c.token_width = 32
+    c.heads = 2
+    c.vision.update(patch=8, depth=1)
+    c.prompt.update(depth=1, max_images=4)
+    c.align.update(fusion_depth=1, progress_depth=1, cross_depth=1)
+    c.mask_head.hidden = 32
+    c.unet.update(base=16, mults=(1, 2), num_res=1, attn_levels=(1,), heads=2, stem=2)
+    c.diffusion.update(num_steps=100, sample_steps=8)
+    c.policy.update(conv_widths=(16, 32, 32), conv_out=8, hidden=64)
+    c.abstract.update(vision_depth=1, prompt_depth=1, fusion_depth=1)
+  validate_model_config(c)
+  return c
+
+
+def validate_model_config(c: ml_collections.ConfigDict) -> None:
+  """Raises ValueError naming the field and its allowed range."""
+  def bad(field, value, allowed):
+    raise ValueError(f'model config: {field}={value!r} is invalid; allowed: {allowed}')
+
+  views = tuple(c.views)
+  if not views or any(v not in ('top', 'front') for v in views) or len(set(views)) != len(views):
+    bad('views', views, "a non-empty subset of ('top', 'front') without repeats")
+  if c.dtype not in ('float32', 'bfloat16'):
+    bad('dtype', c.dtype, "'float32' or 'bfloat16'")
+  if not 8 <= c.prompt_len <= 128:
+    bad('prompt_len', c.prompt_len, '[8, 128]')
+  if c.vocab_size < 3:
+    bad('vocab_size', c.vocab_size, '>= 3 (<pad>, <img>, <unk> first)')
+  if not 1 <= c.heads <= 32 or c.token_width % c.heads:
+    bad('heads', c.heads, f'[1, 32] dividing token_width={c.token_width}')
+  if not 16 <= c.token_width <= 1024:
+    bad('token_width', c.token_width, '[16, 1024]')
+  p = c.vision.patch
+  if p not in (2, 4, 8, 16):
+    bad('vision.patch', p, '2, 4, 8 or 16')
+  for f in ('height', 'width'):
+    if not 16 <= c[f] <= 512 or c[f] % p:
+      bad(f, c[f], f'[16, 512], a multiple of vision.patch={p}')
+  for f, lo, hi in (('vision.depth', 0, 8), ('prompt.depth', 0, 8), ('align.fusion_depth', 1, 8),
+                    ('align.progress_depth', 1, 8), ('align.cross_depth', 1, 4),
+                    ('abstract.vision_depth', 0, 8), ('abstract.prompt_depth', 0, 8),
+                    ('abstract.fusion_depth', 1, 12)):
+    group, name = f.split('.')
+    if not lo <= c[group][name] <= hi:
+      bad(f, c[group][name], f'[{lo}, {hi}]')
+  if not 1 <= c.prompt.max_images <= c.prompt_len:
+    bad('prompt.max_images', c.prompt.max_images, f'[1, prompt_len={c.prompt_len}]')
+  u = c.unet
+  mults = tuple(u.mults)
+  if not 1 <= len(mults) <= 5 or any(m < 1 for m in mults):
+    bad('unet.mults', mults, '1 to 5 positive multipliers')
+  if u.stem not in (1, 2, 4):
+    bad('unet.stem', u.stem, '1, 2 or 4')
+  down = u.stem * 2 ** (len(mults) - 1)
+  for f in ('height', 'width'):
+    if c[f] % down:
+      bad(f, c[f], f'a multiple of unet.stem * 2**(len(mults)-1) = {down}')
+  if not 8 <= u.base <= 512:
+    bad('unet.base', u.base, '[8, 512]')
+  if any(lvl not in range(len(mults)) for lvl in u.attn_levels):
+    bad('unet.attn_levels', tuple(u.attn_levels), f'level indices in [0, {len(mults) - 1}]')
+  if any((u.base * m) % u.heads for m in mults):
+    bad('unet.heads', u.heads, f'dividing every level width {[u.base * m for m in mults]}')
+  if not 1 <= u.num_res <= 4:
+    bad('unet.num_res', u.num_res, '[1, 4]')
+  if not isinstance(u.frame_concat, bool):
+    bad('unet.frame_concat', u.frame_concat, 'True or False')
+  d = c.diffusion
+  if d.schedule not in ('linear', 'cosine'):
+    bad('diffusion.schedule', d.schedule, "'linear' or 'cosine'")
+  if d.prediction not in ('eps', 'v'):
+    bad('diffusion.prediction', d.prediction, "'eps' or 'v'")
+  if not 10 <= d.num_steps <= 4000:
+    bad('diffusion.num_steps', d.num_steps, '[10, 4000]')
+  if not 1 <= d.sample_steps <= d.num_steps:
+    bad('diffusion.sample_steps', d.sample_steps, f'[1, num_steps={d.num_steps}]')
+  if not 0.0 <= d.eta <= 1.0:
+    bad('diffusion.eta', d.eta, '[0, 1]')
+  for k, v in d.cond_dropout.items():
+    if k not in CONDITIONS + ('all',):
+      bad(f'diffusion.cond_dropout.{k}', v, f'keys in {CONDITIONS + ("all",)}')
+    if not 0.0 <= v <= 1.0:
+      bad(f'diffusion.cond_dropout.{k}', v, '[0, 1]')
+  levels = tuple(tuple(l) for l in d.guidance_levels)
+  if (len(levels) < 1 or levels[-1] or any(n not in CONDITIONS for l in levels for n in l)):
+    bad('diffusion.guidance_levels', levels, f'levels of names from {CONDITIONS}, the last one empty')
+  if len(tuple(d.guidance_weights)) != len(levels) - 1:
+    bad('diffusion.guidance_weights', tuple(d.guidance_weights), f'{len(levels) - 1} weights')
+  pol = c.policy
+  for f, lo, hi in (('bins_x', 2, 512), ('bins_y', 2, 512), ('bins_yaw', 4, 360)):
+    if not lo <= pol[f] <= hi:
+      bad(f'policy.{f}', pol[f], f'[{lo}, {hi}]')
+  if c.height % 2 ** len(pol.conv_widths) or c.width % 2 ** len(pol.conv_widths):
+    bad('policy.conv_widths', tuple(pol.conv_widths), 'as many stride-2 convs as the image size allows')

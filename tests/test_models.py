@@ -1,0 +1,278 @@
+"""The models on a TINY config (16x32 images, 2 views, width 32): shapes, padding, gradients, jit/vmap,
+the frame-concat switch, guidance batching, and that S and the forward pass never see the target."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cotdiff_jax import models as models_lib
+from cotdiff_jax.diffusion import guidance, losses
+from cotdiff_jax.nn import layers, policy, vision
+from experiments.configs.model import model_config, validate_model_config
+
+B, L, K = 2, 10, 3
+
+
+def tiny_cfg(**unet):
+  c = model_config('tiny')
+  c.height, c.width, c.prompt_len = 16, 32, L
+  c.vision.patch = 4
+  c.prompt.max_images = 3
+  c.diffusion.num_steps = 20
+  c.policy.conv_widths = (8, 16)
+  # Smallest graphs that still have every kind of part (compile time is this file's cost in CI).
+  c.vision.depth, c.prompt.depth, c.abstract.vision_depth, c.abstract.prompt_depth = 0, 0, 0, 0
+  c.unet.update(dict(mults=(1,), attn_levels=(0,)), **unet)
+  validate_model_config(c)
+  return c
+
+
+def random_params(m, key):
+  """Parameters of init's shapes without compiling init (CI time): LayerNorm/GroupNorm scales near 1,
+  everything else small and non-zero, so zero-initialised output layers hide no gradient."""
+  shapes = jax.eval_shape(m.init, jax.random.PRNGKey(0))
+  flat, tree = jax.tree_util.tree_flatten_with_path(shapes)
+  keys = jax.random.split(key, len(flat))
+  out = []
+  for (path, s), k in zip(flat, keys):
+    base = 1.0 if jax.tree_util.keystr(path).endswith("['scale']") else 0.0
+    out.append(base + 0.1 * jax.random.normal(k, s.shape, s.dtype))
+  return tree.unflatten(out)
+
+
+@pytest.fixture(scope='module')
+def setup():
+  m = models_lib.make_models(tiny_cfg())
+  return m, random_params(m, jax.random.PRNGKey(1))
+
+
+def images(key, b=B):
+  return jax.random.randint(key, (b, 2, 16, 32, 3), 0, 256).astype(jnp.uint8)
+
+
+def make_prompt(key, n_real=(6, 4)):
+  k1, k2 = jax.random.split(key)
+  tokens = np.array(jax.random.randint(k1, (B, L), 3, 20))
+  img_ref = np.full((B, L), -1, np.int32)
+  mask = np.zeros((B, L), bool)
+  for b, n in enumerate(n_real):
+    mask[b, :n] = True
+    tokens[b, n:] = 0
+    tokens[b, 1] = 1; img_ref[b, 1] = 1 + b       # an object crop
+    tokens[b, 3] = 1; img_ref[b, 3] = 0           # the goal scene
+  bank = jax.random.randint(k2, (B, K, 2, 16, 32, 3), 0, 256).astype(jnp.uint8)
+  return models_lib.Prompt(jnp.asarray(tokens), jnp.asarray(img_ref), jnp.asarray(mask), bank,
+                           jnp.ones((B, K), bool))
+
+
+def batch(key):
+  k = jax.random.split(key, 4)
+  return {'x0': images(k[0]), 'xi': images(k[1]), 'xnext': images(k[2])}, make_prompt(k[3])
+
+
+def forward_all(m, params, data, prompt, t, x_t):
+  pp = params['planner']
+  cond = m.condition(pp, data['x0'], data['xi'], prompt)
+  return {'z_align': cond.z_align, 'prompt_tokens': cond.prompt_tokens,
+          'mask': m.mask_logits(pp, cond.z_align),
+          'unet': m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0),
+          'policy': m.policy_apply(params['policy'], data['xi'], data['xnext']),
+          'abstract': m.abstract_apply(params['abstract'], data['xi'], prompt)}
+
+
+@pytest.fixture(scope='module')
+def outputs(setup):
+  m, params = setup
+  data, prompt = batch(jax.random.PRNGKey(2))
+  t = jnp.array([3, 17])
+  x_t = jax.random.normal(jax.random.PRNGKey(3), (B, 2, 16, 32, 3))
+  fn = jax.jit(lambda p, d, pr, tt, x: forward_all(m, p, d, pr, tt, x))
+  return fn, (data, prompt, t, x_t), fn(params, data, prompt, t, x_t)
+
+
+def test_shapes_and_dtypes(setup, outputs):
+  m, params = setup
+  out = outputs[2]
+  d = m.cfg.token_width
+  assert out['z_align'].shape == (B, 2 * 4 * 8, d)
+  assert out['prompt_tokens'].shape == (B, L, d)
+  assert out['mask'].shape == (B, 2, 4, 8) and out['mask'].dtype == jnp.float32
+  assert out['unet'].shape == (B, 2, 16, 32, 3) and out['unet'].dtype == jnp.float32
+  for head in ('policy', 'abstract'):
+    assert {k: v.shape for k, v in out[head].items()} == {
+        'x0': (B, 50), 'y0': (B, 100), 'yaw0': (B, 36), 'x1': (B, 50), 'y1': (B, 100), 'yaw1': (B, 36)}
+  act = m.decode(out['policy'])
+  assert act.shape == (B, 6) and act.dtype == jnp.float32
+  assert np.all((act[:, 0] >= 0.25) & (act[:, 0] <= 0.75) & (act[:, 1] >= -0.5) & (act[:, 1] <= 0.5))
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(out))
+
+
+def test_padding_tokens_change_nothing(setup, outputs):
+  m, params = setup
+  fn, (data, prompt, t, x_t), ref = outputs
+  pad = ~prompt.mask
+  junk = models_lib.Prompt(
+      tokens=jnp.where(pad, 7, prompt.tokens),           # garbage words ...
+      img_ref=jnp.where(pad, 2, prompt.img_ref),         # ... and image refs in the padding
+      mask=prompt.mask,
+      bank_images=prompt.bank_images,
+      bank_mask=prompt.bank_mask)
+  junk = junk.replace(tokens=junk.tokens.at[:, -1].set(1))  # a padded IMG token
+  # Bank slot 2 is referenced only by padding in example 0: changing its pixels changes nothing.
+  junk = junk.replace(bank_images=junk.bank_images.at[0, 2].set(0))
+  got = fn(params, data, junk, t, x_t)
+  for k in ('z_align', 'prompt_tokens', 'unet', 'abstract'):
+    for a, b in zip(jax.tree_util.tree_leaves(ref[k]), jax.tree_util.tree_leaves(got[k])):
+      np.testing.assert_allclose(a, b, atol=1e-5, err_msg=k)
+  # ... while a real token does change the result (the test can fail).
+  real = prompt.replace(tokens=prompt.tokens.at[:, 0].set(9))
+  assert float(jnp.abs(fn(params, data, real, t, x_t)['z_align'] - ref['z_align']).max()) > 1e-4
+
+
+def test_gradients_reach_every_parameter(setup):
+  m, params = setup
+  data, prompt = batch(jax.random.PRNGKey(4))
+  change = jax.random.uniform(jax.random.PRNGKey(5), (B, 2, 16, 32)) > 0.8
+  action = jnp.array([[0.3, -0.2, 0.1, 0.6, 0.3, 1.0], [0.5, 0.1, -2.0, 0.4, -0.4, 0.5]])
+  sym = jnp.array([4, 1])
+  x_t = jax.random.normal(jax.random.PRNGKey(6), (B, 2, 16, 32, 3))
+
+  def loss(p):
+    pp = p['planner']
+    cond = m.condition(pp, data['x0'], data['xi'], prompt)
+    l_mask, _ = losses.mask_loss(m.mask_logits(pp, cond.z_align), change, m.cfg.vision.patch)
+    # One UNet call covers both directions (one example each), so both direction embeddings train.
+    out = m.unet_apply(pp, x_t, jnp.array([2, 11]), data['xi'], cond.z_align, cond.prompt_tokens,
+                       cond.prompt_mask, jnp.array([0, 1]))
+    l_pol, _ = m.policy_loss(m.policy_apply(p['policy'], data['xi'], data['xnext']), action, sym)
+    l_abs, _ = m.policy_loss(m.abstract_apply(p['abstract'], data['xi'], prompt), action, sym)
+    return jnp.mean((out - x_t) ** 2) + l_mask + l_pol + l_abs
+
+  grads = jax.jit(jax.grad(loss))(params)
+  flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+  dead = [jax.tree_util.keystr(k) for k, g in flat if not float(jnp.abs(g).max()) > 0]
+  assert not dead, dead
+  assert all(np.isfinite(np.asarray(g)).all() for _, g in flat)
+  emb = grads['planner']['unet']['direction_embed']['embedding']
+  assert float(jnp.abs(emb[0]).max()) > 0 and float(jnp.abs(emb[1]).max()) > 0
+
+
+def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
+  m, params = setup
+  pp = params['planner']
+  _, (data, prompt, t, x_t), ref = outputs
+
+  @jax.jit
+  def single(x0, xi, pr, tt, xt):
+    add = lambda a: a[None]
+    pr1 = jax.tree_util.tree_map(add, pr)
+    cond = m.condition(pp, add(x0), add(xi), pr1)
+    out = m.unet_apply(pp, add(xt), add(tt), add(xi), cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0)
+    return cond.z_align[0], out[0]
+
+  one = [single(data['x0'][i], data['xi'][i], jax.tree_util.tree_map(lambda a: a[i], prompt), t[i], x_t[i])
+         for i in range(B)]
+  vm = jax.jit(jax.vmap(single))(data['x0'], data['xi'], prompt, t, x_t)
+  for j, name in enumerate(('z_align', 'unet')):
+    np.testing.assert_allclose(vm[j], jnp.stack([o[j] for o in one]), atol=1e-4)
+    np.testing.assert_allclose(ref[name], vm[j], atol=1e-4)
+
+
+def test_frame_concat_switch_changes_input_channels_only():
+  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True)).init_planner, jax.random.PRNGKey(0))
+  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False)).init_planner, jax.random.PRNGKey(0))
+  flat_on = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(on)[0]}
+  flat_off = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(off)[0]}
+  assert flat_on.keys() == flat_off.keys()
+  diff = {k for k in flat_on if flat_on[k] != flat_off[k]}
+  key = "['unet']['conv_in']['kernel']"
+  assert diff == {key}
+  s = tiny_cfg().unet.stem ** 2
+  assert flat_on[key][2] == 6 * s and flat_off[key][2] == 3 * s
+  assert flat_on[key][3] == flat_off[key][3]
+
+
+def test_forward_prediction_sees_target_only_through_noised_input(setup):
+  m, params = setup
+  pp = params['planner']
+  data, prompt = batch(jax.random.PRNGKey(9))
+  f = lambda a: layers.to_unit_range(a)
+  x0, xi, xnext = f(data['x0']), f(data['xi']), f(data['xnext'])
+  t = jnp.array([5, 15])
+  xt_f = jax.random.normal(jax.random.PRNGKey(10), xi.shape)
+  xt_b = jax.random.normal(jax.random.PRNGKey(11), xi.shape)
+
+  def outs(xnext_, xt_f_):
+    o_f, o_b = losses.eq2_predictions(m, pp, x0, xi, xnext_, prompt, t, xt_f_, xt_b)
+    return jnp.stack([jnp.sum(o_f ** 2), jnp.sum(o_b ** 2)])
+
+  # One compiled reverse pass for both outputs: rows are (forward, backward).
+  jac_target, jac_xt = jax.jit(jax.jacrev(outs, argnums=(0, 1)))(xnext, xt_f)
+  assert float(jnp.abs(jac_target[0]).max()) == 0.0
+  assert float(jnp.abs(jac_xt[0]).max()) > 0.0
+  assert float(jnp.abs(jac_target[1]).max()) > 0.0  # the backward pass conditions on x_{i+1}
+  # S has no argument through which a target could enter.
+  import inspect
+  assert list(inspect.signature(m.align_apply).parameters) == ['params', 'x0', 'xi', 'prompt']
+
+
+def test_guided_unet_weight_one_equals_conditional(setup, outputs):
+  m, params = setup
+  pp = params['planner']
+  _, (data, prompt, t, x_t), ref = outputs
+  cond = models_lib.Condition(ref['z_align'], ref['prompt_tokens'], prompt.mask)
+  pats = guidance.drop_patterns(m.cfg.diffusion.guidance_levels)
+
+  @jax.jit
+  def run(w):
+    return guidance.guided(m.denoiser(pp, cond, data['xi']), pats, w)(x_t, t)
+
+  np.testing.assert_allclose(run(jnp.ones(len(pats) - 1)), ref['unet'], atol=1e-4)
+  assert float(jnp.abs(run(jnp.full(len(pats) - 1, 3.0)) - ref['unet']).max()) > 1e-3
+
+
+def test_policy_yaw_symmetry_and_decode(setup):
+  m, _ = setup
+  layout = m.layout
+  action = jnp.array([[0.41, 0.13, 0.2, 0.62, -0.31, 1.1]] * 3)
+  shifted = action.at[:, 5].add(jnp.pi / 2).at[:, 2].add(-jnp.pi / 2)  # quarter turns
+  # Logits that put all mass on the bins of `action`.
+  logits = {k: 50.0 * jax.nn.one_hot(policy.to_bin(action[:, i], *layout[k]), layout[k][2])
+            for i, k in enumerate(policy.ACTION_KEYS)}
+  dec = m.decode(logits)
+  assert np.all(np.abs(np.asarray(dec - action)[:, [0, 3]]) <= 0.5 * 0.5 / 50 + 1e-6)
+  assert np.all(np.abs(np.asarray(dec - action)[:, [1, 4]]) <= 0.5 * 1.0 / 100 + 1e-6)
+  sym = jnp.array([4, 1, 0])
+  # Symmetric targets: for order 4 a quarter-turn-shifted action is the same target; order 1 it is not.
+  ce = jax.jit(lambda a: jax.vmap(lambda a1, s1, l1: m.policy_loss(
+      jax.tree_util.tree_map(lambda x: x[None], l1), a1[None], s1[None])[1]['ce_yaw1'])(a, sym, logits))
+  base, moved = ce(action), ce(shifted)
+  assert abs(float(moved[0] - base[0])) < 1e-4          # order 4: a quarter turn is the same target
+  assert float(moved[1]) > float(base[1]) + 1.0          # order 1: it is not
+  assert float(moved[2]) == 0.0 and float(base[2]) == 0.0  # round shapes: yaw carries no loss
+  t = policy.yaw_target(jnp.array([0.3]), jnp.array([3]), 36)
+  assert int((t > 0).sum()) == 3 and abs(float(t.sum()) - 1) < 1e-6
+
+
+def test_pool_mask_and_mask_loss():
+  pm = jnp.zeros((1, 2, 8, 8), bool).at[0, 1, :4, :2].set(True)
+  pooled = vision.pool_mask(pm, 4)
+  assert pooled.shape == (1, 2, 2, 2)
+  np.testing.assert_allclose(pooled[0, 1], [[0.5, 0.0], [0.0, 0.0]])
+  assert float(pooled[0, 0].sum()) == 0.0
+  good = jnp.where(pooled > 0, 5.0, -5.0)
+  assert float(losses.mask_loss(good, pm, 4)[0]) < float(losses.mask_loss(-good, pm, 4)[0])
+
+
+def test_config_validation_names_field():
+  c = model_config('gpu')
+  c.unet.heads = 7
+  with pytest.raises(ValueError, match='unet.heads'):
+    validate_model_config(c)
+  c = model_config('tiny')
+  c.diffusion.guidance_weights = (1.0,)
+  with pytest.raises(ValueError, match='guidance_weights'):
+    validate_model_config(c)
+  with pytest.raises(ValueError, match='preset'):
+    model_config('huge')
+  assert model_config('default').preset == 'gpu'
