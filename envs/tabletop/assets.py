@@ -183,3 +183,9 @@ FIXTURE_DIMS = {
     # a thin strip along local y
     'line': dict(length=0.2, width=0.01, height=0.002),
 }
+
+# Spatula push (sweep tasks). Reference point = centre of the plate's pushing face, at `bottom` height.
+# It travels in a straight line from pose0 - start_back * u to pose1 - stop_short * u (u = unit push
+# direction), so a block pushed squarely ends with its centre about stop_short - SMALL_BLOCK_SIDE / 2
+# short of pose1.
+SPATULA = dict(width=0.08, thickness=0.01, height=0.03, bottom=0.005, start_back=0.02, stop_short=0.05)

@@ -64,7 +64,7 @@ def env_config(task: str = 'rearrange', level: str = 'L1') -> ml_collections.Con
       iterations=4,
       ls_iterations=6,
       pick_place_steps=100,  # physics steps per pick-place primitive (<= 150)
-      push_steps=100,        # physics steps per push primitive (<= 150)
+      push_steps=150,        # physics steps per push primitive (<= 150): carried blocks need the long settle
       settle_speed=5e-3,     # m/s: an object faster than this at a keyframe counts as unsettled
   ))
   c.placement_tries = 64     # rejection-sampling budget per object, inside the pure sampler

@@ -1,0 +1,112 @@
+"""Training data: keyframe chains (from disk or generated on device) -> transition batches.
+
+A chain is the dict `envs.rollout` returns (docs/data_format.md), with a leading episode axis E.
+A transition batch is what every training stage consumes:
+
+  x0          u8  [B, V, H, W, 3]   first keyframe of the episode
+  xi          u8  [B, V, H, W, 3]   keyframe i (the current observation)
+  xnext       u8  [B, V, H, W, 3]   keyframe i + 1 (the subgoal to generate / reach)
+  change_mask bool [B, V, H, W]     pixels of objects that moved from i to i + 1
+  step        i32 [B]               i
+  prompt_tokens / prompt_img_ref / prompt_mask   [B, L]
+  bank_images u8 [B, S, V, H, W, 3], bank_mask bool [B, S]   (S = the largest bank over the tasks mixed)
+  sub_tokens / sub_img_ref / sub_mask [B, Ls]    privileged sub-prompt of step i
+  action      f32 [B, 6]            oracle primitive i
+  yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
+
+Only successful oracle episodes are used, and only valid steps. Everything is jittable so that on the
+GPU the whole pipeline (rollout -> transitions) stays on device.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.tabletop import assets
+
+CHAIN_FIELDS = ('frames', 'change_mask', 'action_valid', 'actions', 'moved', 'prompt_tokens',
+                'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask', 'sub_tokens', 'sub_img_ref',
+                'sub_mask', 'shape', 'success')
+
+
+def pad_bank(chains: dict, size: int) -> dict:
+  """Pad the image bank to `size` entries so chains of different families can be mixed."""
+  s = chains['bank_images'].shape[1]
+  if s > size:
+    raise ValueError(f'bank has {s} images, more than the requested {size}')
+  if s == size:
+    return chains
+  xp = jnp if isinstance(chains['bank_images'], jax.Array) else np
+  pad = lambda a: xp.concatenate([a, xp.zeros((a.shape[0], size - s) + a.shape[2:], a.dtype)], 1)
+  return dict(chains, bank_images=pad(chains['bank_images']), bank_mask=pad(chains['bank_mask']))
+
+
+def pad_steps(chains: dict, n: int) -> dict:
+  """Pad the step axis to n primitives (n + 1 frames) so tasks with other chain lengths can be mixed."""
+  cur = chains['actions'].shape[1]
+  if cur == n:
+    return chains
+  if cur > n:
+    raise ValueError(f'chain has {cur} steps, more than the requested {n}')
+  xp = jnp if isinstance(chains['actions'], jax.Array) else np
+  out = dict(chains)
+  for k in ('frames', 'frame_ids', 'frame_valid', 'obj_pos', 'obj_yaw'):
+    if k in chains:
+      a = chains[k]
+      out[k] = xp.concatenate([a, xp.repeat(a[:, -1:], n - cur, 1)], 1)
+  for k in ('change_mask', 'action_valid', 'actions', 'moved', 'sub_tokens', 'sub_img_ref', 'sub_mask',
+            'unsettled', 'clipped'):
+    if k in chains:
+      a = chains[k]
+      out[k] = xp.concatenate([a, xp.zeros((a.shape[0], n - cur) + a.shape[2:], a.dtype)], 1)
+  return out
+
+
+def concat_chains(parts: list[dict]) -> dict:
+  """Mix chains of several tasks: pad banks and step axes, then concatenate the episodes."""
+  size = max(p['bank_images'].shape[1] for p in parts)
+  n = max(p['actions'].shape[1] for p in parts)
+  parts = [pad_steps(pad_bank({k: p[k] for k in CHAIN_FIELDS}, size), n) for p in parts]
+  xp = jnp if isinstance(parts[0]['actions'], jax.Array) else np
+  # shape/active have K per family; the batch only needs the moved object's symmetry, precompute it
+  sym = [moved_symmetry(p) for p in parts]
+  out = {k: xp.concatenate([p[k] for p in parts], 0) for k in CHAIN_FIELDS if k != 'shape'}
+  out['step_symmetry'] = xp.concatenate(sym, 0)
+  return out
+
+
+def moved_symmetry(chains: dict):
+  """i32 [E, N]: symmetry order of the (first) object moved in each step (0 when none moved)."""
+  xp = jnp if isinstance(chains['moved'], jax.Array) else np
+  moved = chains['moved']
+  slot = xp.argmax(moved, -1)
+  shape = xp.take_along_axis(chains['shape'][:, : moved.shape[-1]], slot, 1)
+  sym = xp.asarray(assets.SYMMETRY_ORDER)[shape]
+  return xp.where(moved.any(-1), sym, 0).astype(np.int32)
+
+
+def sample_transitions(chains: dict, key, batch_size: int) -> dict:
+  """A batch of (episode, step) pairs drawn uniformly over valid steps of successful episodes."""
+  valid = chains['action_valid'] & chains['success'][:, None]
+  e_n = valid.shape
+  flat = valid.reshape(-1)
+  logits = jnp.where(flat, 0.0, -jnp.inf)
+  idx = jax.random.categorical(key, logits, shape=(batch_size,))
+  e, i = idx // e_n[1], idx % e_n[1]
+  frames = chains['frames']
+  sym = chains['step_symmetry'] if 'step_symmetry' in chains else moved_symmetry(chains)
+  return {
+      'x0': frames[e, 0], 'xi': frames[e, i], 'xnext': frames[e, i + 1],
+      'change_mask': chains['change_mask'][e, i], 'step': i.astype(jnp.int32),
+      'prompt_tokens': chains['prompt_tokens'][e], 'prompt_img_ref': chains['prompt_img_ref'][e],
+      'prompt_mask': chains['prompt_mask'][e],
+      'bank_images': chains['bank_images'][e], 'bank_mask': chains['bank_mask'][e],
+      'sub_tokens': chains['sub_tokens'][e, i], 'sub_img_ref': chains['sub_img_ref'][e, i],
+      'sub_mask': chains['sub_mask'][e, i],
+      'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i],
+  }
+
+
+def to_device(chains: dict) -> dict:
+  return {k: jnp.asarray(v) for k, v in chains.items()}

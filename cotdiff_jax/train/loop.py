@@ -1,0 +1,231 @@
+"""The one training loop of every stage.
+
+    result = run_stage(cfg, 'align' | 'diffusion' | 'policy', resume=False)
+
+data source -> batch sharded over a Mesh of every device -> donated jitted update -> NaN guard ->
+metrics (JSONL, TensorBoard, tqdm) -> orbax checkpoint every ckpt.every steps and at the end ->
+summary line naming the checkpoint. With resume=True the run continues from the latest checkpoint
+in the stage's directory and, because data, noise and schedule are pure functions of (seed, step),
+ends with the same parameters as an uninterrupted run. Without it, a directory that already holds
+checkpoints is refused (nothing is overwritten).
+
+Stage 2 loads S from the stage-1 checkpoint (experiments/configs/train.py diffusion.stage1_ckpt) and
+refuses one whose env or S-related model config differs, naming the fields.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cotdiff_jax import models as models_lib
+from cotdiff_jax.train import checkpoint, guard, logging as logging_lib, optim, sharding, source as source_lib
+from cotdiff_jax.train import stages, state as state_lib
+from envs.tabletop import config as envcfg
+
+# What a stage-1 checkpoint must share with stage 2 for its S to be usable.
+STAGE1_FIELDS = (
+    'stage', 'env_config.version', 'env_config.views', 'env_config.height', 'env_config.width',
+    'env_config.prompt_len', 'model_config.views', 'model_config.height', 'model_config.width',
+    'model_config.prompt_len', 'model_config.vocab_size', 'model_config.token_width',
+    'model_config.heads', 'model_config.vision', 'model_config.prompt', 'model_config.align',
+    'model_config.mask_head')
+# What a checkpoint must share with the run that resumes it.
+RESUME_FIELDS = ('stage', 'model_config', 'env_config_hash', 'global_batch', 'train_config.data',
+                 'train_config.optim', 'train_config.seed', 'policy_head')
+
+Hook = Callable[[int, Any], None]
+
+
+@dataclasses.dataclass
+class StageResult:
+  state: Any
+  step: int
+  ckpt_dir: str
+  log_dir: str
+  summary: str
+  last_metrics: dict
+
+
+def stage_meta(c, stage: str, model_cfg, global_batch: int, command: str | None = None, **extra) -> dict:
+  return checkpoint.make_meta(
+      stage, model_cfg, envcfg.env_config_dict(c.env), command=command,
+      train_config=c.to_dict(), global_batch=global_batch, devices=jax.device_count(),
+      tasks=list(c.data.tasks), policy_head=c.policy.head if stage == 'policy' else None, **extra)
+
+
+def resolve_stage1_dir(c) -> str | None:
+  """diffusion.stage1_ckpt: a path, '' (none) or 'auto' (<workdir>/align/ckpt when it has a checkpoint)."""
+  p = c.diffusion.stage1_ckpt
+  if p == 'auto':
+    auto = os.path.join(c.workdir, 'align', 'ckpt')
+    return auto if os.path.isdir(auto) and os.listdir(auto) else None
+  if not p:
+    return None
+  if not os.path.isdir(p):
+    raise FileNotFoundError(f'diffusion.stage1_ckpt={p!r}: no such checkpoint directory')
+  return p
+
+
+def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
+  """(params, trainable mask, notes) of a fresh run."""
+  all_params = models.init(jax.random.key(c.seed))
+  params = stages.stage_params(stage, all_params, c.policy.head)
+  notes = {}
+  freeze = False
+  if stage == 'diffusion':
+    s1 = resolve_stage1_dir(c)
+    if s1 is None:
+      print('[diffusion] no stage-1 checkpoint (run experiments.pretrain_align first, or set '
+            '--config.diffusion.stage1_ckpt); S starts from random init and is trained', flush=True)
+    else:
+      s1_params, s1_meta = checkpoint.load_params(s1, which='ema')
+      want = dict(meta, stage='align')
+      checkpoint.check_compatible(s1_meta, want, STAGE1_FIELDS)
+      params = stages.load_align(params, s1_params)
+      freeze = bool(c.diffusion.freeze_align)
+      notes = dict(stage1_ckpt=os.path.abspath(s1), stage1_step=s1_meta.get('step'))
+  return params, stages.trainable_mask(stage, params, freeze), notes
+
+
+def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int | None = None,
+              command: str | None = None, progress: bool = True, hooks: Sequence[Hook] = (),
+              make_hooks: Callable | None = None) -> StageResult:
+  """Trains one stage to c.steps (or stops after step `stop_at`, unsaved, to simulate a crash).
+
+  source: a data source (source.py) to use instead of the configured one. make_hooks(models, source,
+  log_dir) -> hooks, for hooks that need the models (the stage-2 PNG grid).
+  """
+  from experiments.configs import train as train_cfg
+  train_cfg.validate(c, stage)
+  model_cfg = train_cfg.resolve(c)
+  ckpt_dir, log_dir = train_cfg.stage_dirs(c, stage)
+  mesh = sharding.make_mesh()
+  gb = sharding.global_batch_size(c.per_device_batch, mesh)
+  models = models_lib.make_models(model_cfg)
+  meta = stage_meta(c, stage, model_cfg, gb, command)
+
+  mgr = checkpoint.open_manager(ckpt_dir, keep=c.ckpt.keep, every=c.ckpt.every)
+  has_ckpt = mgr.latest_step() is not None
+  if has_ckpt and not resume:
+    raise FileExistsError(f'{ckpt_dir} already holds checkpoints (latest step {mgr.latest_step()}); '
+                          'pass --resume to continue it, or choose another --config.workdir')
+  params, trainable, notes = init_stage_params(c, stage, models, model_cfg, meta)
+  meta.update(notes)
+  optimizer = optim.make_optimizer(c.optim, trainable)
+  state = sharding.replicate(state_lib.make_train_state(params, optimizer, c.seed), mesh)
+  if has_ckpt:
+    state, old_meta = checkpoint.restore_latest(mgr, state)
+    checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
+    for k in ('stage1_ckpt', 'stage1_step'):
+      if k in old_meta:
+        meta[k] = old_meta[k]
+  elif resume:
+    print(f'[{stage}] --resume: no checkpoint in {ckpt_dir}, starting from step 0', flush=True)
+  start = int(jax.device_get(state.step))
+
+  if source is None:
+    source = source_lib.make_source(c, gb)
+  hooks = list(hooks) + (list(make_hooks(models, source, log_dir)) if make_hooks else [])
+  compute = jnp.bfloat16 if model_cfg.dtype == 'bfloat16' else jnp.float32
+  update = state_lib.make_update_fn(stages.make_loss(stage, models, c), optimizer,
+                                    stages.ema_decay(stage, c), compute, optim.make_schedule(c.optim), mesh)
+  end = c.steps if stop_at is None else min(c.steps, stop_at)
+  writer = logging_lib.MetricsWriter(log_dir, total_steps=c.steps, start_step=start, desc=stage,
+                                     progress=progress)
+  pending: list = []
+  metrics: dict = {}
+  last_saved = start if has_ckpt else None
+  try:
+    for step in range(start, end):
+      batch = sharding.shard_batch(source.batch(step), mesh)
+      state, metrics = update(state, batch)
+      pending.append((step, metrics))
+      done = step + 1
+      saving = done % c.ckpt.every == 0 or done == c.steps
+      if saving or done % c.log_every == 0 or done == end:
+        # The guard must run before any save, so a bad step never reaches the disk.
+        for s, m in pending:
+          guard.check_finite(m, s)
+        pending = []
+        writer.write(done, metrics)
+      if saving:
+        checkpoint.save(mgr, done, state, meta, force=True)
+        last_saved = done
+      for h in hooks:
+        h(done, state)
+  finally:
+    mgr.wait_until_finished()
+  step = int(jax.device_get(state.step))
+  where = f'{os.path.abspath(ckpt_dir)}/{last_saved}' if last_saved is not None else None
+  summary = writer.close(checkpoint=where, step=step)
+  mgr.close()
+  return StageResult(state=state, step=step, ckpt_dir=ckpt_dir, log_dir=log_dir, summary=summary,
+                     last_metrics=dict(writer.last))
+
+
+# ------------------------------------------------------------------------- stage-2 PNG grid
+
+def chain_grid(models, params, chains: dict, key, episodes: int) -> np.ndarray:
+  """u8 image: per episode a ground-truth row x_0..x_N and a generated row x_0, x^_1..x^_N, where
+  x^_{i+1} is sampled from (x_0, x^_i, prompt): the chain the planner would imagine. Views are
+  stacked vertically inside a cell; invalid steps are grey."""
+  ch = jax.device_get({k: chains[k][:episodes] for k in
+                       ('frames', 'action_valid', 'prompt_tokens', 'prompt_img_ref', 'prompt_mask',
+                        'bank_images', 'bank_mask')})
+  params = jax.device_get(params)
+  prompt = models_lib.Prompt(tokens=ch['prompt_tokens'], img_ref=ch['prompt_img_ref'],
+                             mask=ch['prompt_mask'], bank_images=ch['bank_images'], bank_mask=ch['bank_mask'])
+  sample = _jitted_sampler(models)
+  frames = ch['frames']                                  # [G, N+1, V, H, W, 3]
+  n = frames.shape[1] - 1
+  gen = [frames[:, 0]]
+  for i in range(n):
+    gen.append(np.asarray(sample(params, frames[:, 0], gen[-1], prompt, jax.random.fold_in(key, i))))
+  gen = np.stack(gen, 1)
+  valid = np.concatenate([np.ones((frames.shape[0], 1), bool), ch['action_valid']], 1)
+  grey = np.full_like(frames, 128)
+  gt = np.where(valid[..., None, None, None, None], frames, grey)
+  gen = np.where(valid[..., None, None, None, None], gen, grey)
+  rows = np.stack([gt, gen], 1).reshape((-1,) + frames.shape[1:])   # [2G, N+1, V, H, W, 3]
+  r, cols, v, h, w, _ = rows.shape
+  cells = np.pad(rows.reshape(r, cols, v * h, w, 3), ((0, 0), (0, 0), (1, 1), (1, 1), (0, 0)),
+                 constant_values=255)
+  return cells.transpose(0, 2, 1, 3, 4).reshape(r * (v * h + 2), cols * (w + 2), 3)
+
+
+_SAMPLERS: dict = {}
+
+
+def _jitted_sampler(models):
+  if id(models) not in _SAMPLERS:
+    _SAMPLERS[id(models)] = (models, jax.jit(
+        lambda p, x0, xi, prompt, key: models_lib.to_uint8(models.sample(p, x0, xi, prompt, key))))
+  return _SAMPLERS[id(models)][1]
+
+
+def grid_hooks(c):
+  """make_hooks for run_stage: every diffusion.grid_every steps (and at the end) a PNG
+  <log_dir>/grids/step_XXXXXXX.png of chains from the EMA parameters (render.write_png, no cv2)."""
+  every = c.diffusion.grid_every
+  episodes = c.diffusion.grid_episodes
+
+  def make(models, source, log_dir):
+    if every <= 0:
+      return []
+    out_dir = os.path.join(log_dir, 'grids')
+
+    def hook(step, state):
+      if step % every and step != c.steps:
+        return
+      from envs.tabletop import render
+      chains = source.current_chains(0)
+      img = chain_grid(models, state.ema_params, chains, jax.random.key(c.seed + step), episodes)
+      os.makedirs(out_dir, exist_ok=True)
+      render.write_png(os.path.join(out_dir, f'step_{step:07d}.png'), img)
+    return [hook]
+  return make

@@ -1,0 +1,106 @@
+"""Parameters-only releases (experiments.export) and their loader.
+
+<out>/params.npz     one array per leaf, key = '/'-joined tree path; bf16 leaves stored as their uint16
+                     bit pattern (numpy has no bfloat16), listed in manifest['bf16_leaves']
+<out>/manifest.json  format, stage, which ('ema' | 'params'), dtype, config (train config), model_config,
+                     env_config, env_hash, command (training), steps, commit (training and export),
+                     params_file, sha256 of params.npz, num_params
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import jax
+import ml_dtypes
+import numpy as np
+
+from cotdiff_jax.train import checkpoint
+
+FORMAT = 'cotdiff_jax.release'
+PARAMS_FILE, MANIFEST = 'params.npz', 'manifest.json'
+
+
+def _flatten(tree, prefix=''):
+  if isinstance(tree, dict):
+    out = {}
+    for k, v in tree.items():
+      out.update(_flatten(v, f'{prefix}{k}/'))
+    return out
+  return {prefix[:-1]: np.asarray(tree)}
+
+
+def _unflatten(flat: dict) -> dict:
+  out: dict = {}
+  for path, v in flat.items():
+    node = out
+    *parents, leaf = path.split('/')
+    for p in parents:
+      node = node.setdefault(p, {})
+    node[leaf] = v
+  return out
+
+
+def sha256_file(path: str) -> str:
+  h = hashlib.sha256()
+  with open(path, 'rb') as f:
+    for chunk in iter(lambda: f.read(1 << 20), b''):
+      h.update(chunk)
+  return h.hexdigest()
+
+
+def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'ema',
+           step: int | None = None) -> dict:
+  """Writes the release; returns its manifest."""
+  if dtype not in ('bfloat16', 'float32'):
+    raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
+  params, meta = checkpoint.load_params(ckpt_dir, which=which, step=step)
+  flat = _flatten(params)
+  arrays, bf16 = {}, []
+  for k, v in flat.items():
+    if np.issubdtype(v.dtype, np.floating):
+      v = v.astype(np.float32)
+      if dtype == 'bfloat16':
+        v = v.astype(ml_dtypes.bfloat16).view(np.uint16)
+        bf16.append(k)
+    arrays[k] = v
+  os.makedirs(out_dir, exist_ok=True)
+  tmp = os.path.join(out_dir, '.tmp_' + PARAMS_FILE)
+  with open(tmp, 'wb') as f:
+    np.savez(f, **arrays)
+  os.replace(tmp, os.path.join(out_dir, PARAMS_FILE))
+  manifest = dict(
+      format=FORMAT, format_version=1, stage=meta.get('stage'), which=which, dtype=dtype,
+      config=meta.get('train_config'), model_config=meta.get('model_config'),
+      env_config=meta.get('env_config'), env_hash=meta.get('env_config_hash'),
+      command=meta.get('command'), steps=meta.get('step'), commit=meta.get('git_commit'),
+      export_commit=checkpoint.git_commit(), checkpoint=os.path.abspath(ckpt_dir),
+      params_file=PARAMS_FILE, sha256=sha256_file(os.path.join(out_dir, PARAMS_FILE)),
+      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())))
+  with open(os.path.join(out_dir, MANIFEST), 'w') as f:
+    json.dump(manifest, f, indent=1, sort_keys=True)
+  return manifest
+
+
+def load_release(out_dir: str, as_float32: bool = True):
+  """(params, manifest); refuses a params file whose sha256 differs from the manifest's."""
+  with open(os.path.join(out_dir, MANIFEST)) as f:
+    manifest = json.load(f)
+  if manifest.get('format') != FORMAT:
+    raise ValueError(f'{out_dir}: not a {FORMAT} release')
+  path = os.path.join(out_dir, manifest['params_file'])
+  digest = sha256_file(path)
+  if digest != manifest['sha256']:
+    raise ValueError(f'{path}: sha256 {digest} != manifest {manifest["sha256"]} (corrupt or replaced)')
+  bf16 = set(manifest.get('bf16_leaves', ()))
+  flat = {}
+  with np.load(path, allow_pickle=False) as z:
+    for k in z.files:
+      v = z[k]
+      if k in bf16:
+        v = v.view(ml_dtypes.bfloat16)
+        if as_float32:
+          v = v.astype(np.float32)
+      flat[k] = v
+  return _unflatten(flat), manifest

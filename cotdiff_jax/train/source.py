@@ -1,0 +1,181 @@
+"""Data sources: keyframe chains for `cotdiff_jax.data.sample_transitions`, train split only.
+
+Every source is a pure function of (config, step): `batch(step)` draws the global transition batch of
+that step from the chains of refresh r = step // refresh_every, with a key folded from (seed, step).
+So a resumed run sees exactly the batches an uninterrupted one would have seen.
+
+  OnDeviceSource    regenerates oracle episodes on device from seeds: refresh r of task T uses
+                    episode indices [r*E, (r+1)*E) of (T, level, 'train', seed) (envs.rollout).
+  DatasetSource     chains read once from experiments.generate_data dirs (refused unless train split
+                    and the run's env config).
+  SyntheticSource   moving coloured squares in the chain format: tests, and machines where the
+                    physics cannot run. Not the benchmark.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cotdiff_jax import data as datalib
+from envs.tabletop import assets, config as envcfg
+
+
+class _Source:
+  """Caches the chains of the current refresh; batch(step) -> transition batch (device arrays)."""
+  refresh_every: int = 0
+
+  def __init__(self, batch_size: int, seed: int):
+    self.batch_size, self.seed = batch_size, seed
+    self._refresh, self._chains = None, None
+    self._sample = jax.jit(datalib.sample_transitions, static_argnums=2)
+
+  def chains(self, refresh: int) -> dict:
+    raise NotImplementedError
+
+  def refresh_of(self, step: int) -> int:
+    return step // self.refresh_every if self.refresh_every > 0 else 0
+
+  def current_chains(self, step: int) -> dict:
+    r = self.refresh_of(step)
+    if r != self._refresh:
+      self._chains, self._refresh = None, None        # free the old chains before making new ones
+      self._chains, self._refresh = self.chains(r), r
+    return self._chains
+
+  def batch(self, step: int) -> dict:
+    chains = self.current_chains(step)
+    key = jax.random.fold_in(jax.random.key(self.seed), step)
+    return self._sample(chains, key, self.batch_size)
+
+
+class OnDeviceSource(_Source):
+  def __init__(self, env_config, tasks, level: str, episodes: int, refresh_every: int, seed: int,
+               batch_size: int):
+    super().__init__(batch_size, seed)
+    from envs import rollout
+    from envs.tabletop import env as envlib
+    self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
+    self._rollout = rollout
+    self._fns = {}
+    for t in self.tasks:
+      cfg = env_config.copy_and_resolve_references()
+      cfg.task, cfg.level = t, level
+      self._fns[t] = rollout.make_rollout_fn(envlib.make_env(t, level, cfg))
+
+  def chains(self, refresh: int) -> dict:
+    parts = []
+    for t in self.tasks:
+      keys = self._rollout.episode_keys(t, self.level, 'train', self.seed, refresh * self.episodes,
+                                        self.episodes)
+      parts.append(self._fns[t](keys))
+    out = datalib.concat_chains(parts)
+    if not bool(jnp.any(out['success'])):
+      raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '
+                         f'{self.episodes}; raise data.episodes_per_refresh')
+    return out
+
+
+class DatasetSource(_Source):
+  def __init__(self, dirs, env_config, batch_size: int, seed: int):
+    super().__init__(batch_size, seed)
+    from envs import dataset
+    parts = []
+    for d in dirs:
+      meta = dataset.open_meta(d)
+      if meta['split'] != 'train':
+        raise ValueError(f'{d}: split {meta["split"]!r}; training reads only the train split')
+      want = env_config.copy_and_resolve_references()
+      want.task, want.level = meta['task'], meta['level']
+      _, arrays = dataset.load(d, expect_env_config=want)
+      parts.append(arrays)
+    self._all = datalib.to_device(datalib.concat_chains(parts))
+
+  def chains(self, refresh: int) -> dict:
+    return self._all
+
+
+class SyntheticSource(_Source):
+  """E episodes of N steps: step i moves square (i mod Kp) to a new place; the action is that move."""
+
+  def __init__(self, env_config, episodes: int, refresh_every: int, seed: int, batch_size: int,
+               steps: int = 2, objects: int = 2):
+    super().__init__(batch_size, seed)
+    self.refresh_every = refresh_every
+    self._make = jax.jit(functools.partial(
+        synthetic_chains, views=len(env_config.views), height=env_config.height,
+        width=env_config.width, prompt_len=env_config.prompt_len, sub_len=env_config.subprompt_len,
+        steps=steps, objects=objects, episodes=episodes))
+
+  def chains(self, refresh: int) -> dict:
+    return self._make(jax.random.fold_in(jax.random.key(self.seed + 7919), refresh))
+
+
+def _square_image(pos, colors, height, width, views):
+  """u8 [V, H, W, 3] and ids u8 [V, H, W]: squares of half-size 0.05 m at world (x, y), top-view
+  pixel convention of docs/architecture.md; the second view is the first flipped (a stand-in)."""
+  r = 0.25 + (jnp.arange(height) + 0.5) * 0.5 / height
+  cc = -0.5 + (jnp.arange(width) + 0.5) * 1.0 / width
+  inside = ((jnp.abs(r[None, :, None] - pos[:, 0, None, None]) < 0.05)
+            & (jnp.abs(cc[None, None, :] - pos[:, 1, None, None]) < 0.05))          # [K, H, W]
+  ids = jnp.max(inside * (jnp.arange(pos.shape[0]) + 1)[:, None, None], 0).astype(jnp.uint8)
+  lut = jnp.concatenate([jnp.full((1, 3), 200, jnp.uint8), colors], 0)
+  rgb = lut[ids]
+  stack = [rgb, rgb[::-1]][:views]
+  return jnp.stack(stack), jnp.stack([ids, ids[::-1]][:views])
+
+
+def synthetic_chains(key, *, views, height, width, prompt_len, sub_len, steps, objects, episodes):
+  def one(k):
+    kc, kp, km, kt = jax.random.split(k, 4)
+    colors = jax.random.randint(kc, (objects, 3), 0, 180).astype(jnp.uint8)
+    lo = jnp.array([assets.WORKSPACE_X[0] + 0.06, assets.WORKSPACE_Y[0] + 0.06])
+    hi = jnp.array([assets.WORKSPACE_X[1] - 0.06, assets.WORKSPACE_Y[1] - 0.06])
+    start = jax.random.uniform(kp, (objects, 2), minval=lo, maxval=hi)
+    targets = jax.random.uniform(km, (steps, 2), minval=lo, maxval=hi)
+
+    def body(pos, i):
+      who = i % objects
+      new = pos.at[who].set(targets[i])
+      action = jnp.concatenate([pos[who], jnp.zeros(1), targets[i], jnp.zeros(1)])
+      moved = jnp.arange(objects) == who
+      return new, (new, action, moved)
+
+    _, (poses, actions, moved) = jax.lax.scan(body, start, jnp.arange(steps))
+    all_pos = jnp.concatenate([start[None], poses], 0)
+    frames, ids = jax.vmap(lambda p: _square_image(p, colors, height, width, views))(all_pos)
+    lut = jnp.concatenate([jnp.zeros((steps, 1), bool), moved], 1)                  # [N, 1+K]
+    ids32 = ids.astype(jnp.int32)                                                   # [N+1, V, H, W]
+    hit = jax.vmap(lambda l, a, b: l[a] | l[b])(lut, ids32[:-1], ids32[1:])
+    cm = hit
+    tokens = jax.random.randint(kt, (prompt_len,), 3, 20)
+    bank = jnp.concatenate([frames[-1:], jnp.zeros((objects,) + frames.shape[1:], jnp.uint8)], 0)
+    return {
+        'frames': frames, 'change_mask': cm, 'action_valid': jnp.ones((steps,), bool),
+        'actions': actions.astype(jnp.float32), 'moved': moved,
+        'prompt_tokens': tokens.astype(jnp.int32), 'prompt_img_ref': jnp.zeros((prompt_len,), jnp.int32),
+        'prompt_mask': jnp.arange(prompt_len) < 8,
+        'bank_images': bank, 'bank_mask': jnp.arange(objects + 1) < 1,
+        'sub_tokens': jnp.zeros((steps, sub_len), jnp.int32),
+        'sub_img_ref': jnp.zeros((steps, sub_len), jnp.int32), 'sub_mask': jnp.zeros((steps, sub_len), bool),
+        'shape': jnp.zeros((objects,), jnp.int32), 'success': jnp.array(True),
+    }
+
+  return jax.vmap(one)(jax.random.split(key, episodes))
+
+
+def make_source(c, batch_size: int) -> _Source:
+  """The configured source (c: experiments/configs/train.py config). 'auto' = dataset dirs if given,
+  else on-device rollouts."""
+  d = c.data
+  kind = d.source
+  if kind == 'auto':
+    kind = 'dataset' if d.dirs else 'ondevice'
+  if kind == 'dataset':
+    return DatasetSource(tuple(d.dirs), c.env, batch_size, d.seed)
+  if kind == 'synthetic':
+    return SyntheticSource(c.env, d.episodes_per_refresh, d.refresh_every, d.seed, batch_size)
+  return OnDeviceSource(c.env, d.tasks, d.level, d.episodes_per_refresh, d.refresh_every, d.seed,
+                        batch_size)

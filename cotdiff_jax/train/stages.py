@@ -1,0 +1,159 @@
+"""Per-stage parameter trees, trainable masks and loss functions (paper Sec. 3.2-3.3).
+
+  'align'     stage 1: S (vision V, prompt encoder, alignment) and D trained on mask prediction:
+              soft BCE + dice on the patch-pooled change masks; mask IoU reported. E untouched.
+  'diffusion' stage 2: E trained with Eq. 2's forward and backward terms (each switchable), S loaded
+              from stage 1 and frozen or fine-tuned.
+  'policy'    F: (x_i, x_{i+1}) -> oracle primitive, or the abstract baseline (prompt, x_i) -> primitive.
+
+Every loss has the update's signature loss_fn(params, batch, rng) -> (loss, aux) with `batch` a
+transition batch of cotdiff_jax.data and `params` the stage's tree (`stage_params`).
+"""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from cotdiff_jax.diffusion import guidance, losses, schedules as sch
+from cotdiff_jax.models import Prompt
+from cotdiff_jax.nn import layers, vision
+
+# The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them.
+ALIGN_PARTS = ('vision', 'image_pool', 'prompt', 'align', 'mask_head')
+
+
+def stage_params(stage: str, all_params: dict, policy_head: str = 'policy'):
+  """The tree a stage trains, out of models.init(key)'s {'planner', 'policy', 'abstract'}."""
+  if stage in ('align', 'diffusion'):
+    return all_params['planner']
+  return all_params[policy_head]
+
+
+def trainable_mask(stage: str, params, freeze_align: bool = True):
+  """Pytree of bools (True = trained) for optim.make_optimizer."""
+  def mark(flag_of_part):
+    return {k: jax.tree.map(lambda _: flag_of_part(k), v) for k, v in params.items()}
+  if stage == 'align':
+    return mark(lambda k: k in ALIGN_PARTS)
+  if stage == 'diffusion' and freeze_align:
+    return mark(lambda k: k not in ALIGN_PARTS)
+  return jax.tree.map(lambda _: True, params)
+
+
+def load_align(planner_params: dict, stage1_params: dict) -> dict:
+  """Planner tree with S/D replaced by stage 1's; shapes must match (else ValueError naming the leaf)."""
+  out = dict(planner_params)
+  for k in ALIGN_PARTS:
+    if k not in stage1_params:
+      raise ValueError(f'stage-1 parameters have no {k!r} sub-tree')
+    want = jax.tree_util.tree_leaves_with_path(planner_params[k])
+    got = jax.tree_util.tree_leaves_with_path(stage1_params[k])
+    if [p for p, _ in want] != [p for p, _ in got]:
+      raise ValueError(f'stage-1 {k!r} parameters have another structure than this model config')
+    for (p, a), (_, b) in zip(want, got):
+      if a.shape != b.shape:
+        raise ValueError(f'stage-1 parameter {k}{jax.tree_util.keystr(p)} has shape {b.shape}, '
+                         f'this model config needs {a.shape}')
+    out[k] = jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), planner_params[k], stage1_params[k])
+  return out
+
+
+def dice_loss(logits, target, eps: float = 1.0):
+  """1 - soft dice per example, [B]; logits and target [B, ...] (target in [0, 1]). eps keeps an
+  all-empty mask (no change) from dominating: predicting empty there costs ~0."""
+  p = jax.nn.sigmoid(logits.astype(jnp.float32)).reshape(logits.shape[0], -1)
+  t = target.astype(jnp.float32).reshape(target.shape[0], -1)
+  inter = (p * t).sum(-1)
+  return 1.0 - (2.0 * inter + eps) / (p.sum(-1) + t.sum(-1) + eps)
+
+
+def make_align_loss(models, bce_weight: float = 1.0, dice_weight: float = 1.0):
+  patch = models.cfg.vision.patch
+
+  def loss_fn(params, batch, rng):
+    del rng
+    prompt = Prompt.from_batch(batch)
+    z = models.align_apply(params, batch['x0'], batch['xi'], prompt)
+    logits = models.mask_logits(params, z).astype(jnp.float32)
+    chex.assert_rank(logits, 4)
+    bce, m = losses.mask_loss(logits, batch['change_mask'], patch)
+    dice = dice_loss(logits, vision.pool_mask(batch['change_mask'], patch)).mean()
+    loss = bce_weight * bce + dice_weight * dice
+    return loss, {'mask_bce': bce, 'mask_dice': dice, 'mask_iou': m['mask_iou']}
+  return loss_fn
+
+
+def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mask_weight: float = 0.0):
+  """Eq. 2: forward E(noisy x_{i+1} | x_i, z_align^i, P, dir 0) and backward
+  E(noisy x_i | x_{i+1}, z_align^i, P, dir 1), one z_align^i = S(x_0, x_i, P) for both."""
+  if not (forward or backward):
+    raise ValueError('diffusion loss needs the forward or the backward term')
+  d = models.cfg.diffusion
+  sched = models.schedule
+  patch = models.cfg.vision.patch
+
+  def term(params, cond, clean, cond_frame, direction, t, key):
+    k_eps, k_drop = jax.random.split(key)
+    x = layers.to_unit_range(clean)
+    eps = jax.random.normal(k_eps, x.shape, jnp.float32)
+    x_t = sch.q_sample(sched, x, t, eps)
+    drop = guidance.sample_cond_drop(k_drop, x.shape[0], d.cond_dropout)
+    out = models.unet_apply(params, x_t.astype(cond.z_align.dtype), t, cond_frame, cond.z_align,
+                            cond.prompt_tokens, cond.prompt_mask, direction, drop)
+    return jnp.mean((out.astype(jnp.float32) - sch.target(sched, x, t, eps, d.prediction)) ** 2)
+
+  def loss_fn(params, batch, rng):
+    k_t, k_f, k_b = jax.random.split(rng, 3)
+    b = batch['xi'].shape[0]
+    t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
+    cond = models.condition(params, batch['x0'], batch['xi'], Prompt.from_batch(batch))
+    aux, loss = {}, jnp.zeros((), jnp.float32)
+    if forward:
+      aux['loss_forward'] = term(params, cond, batch['xnext'], batch['xi'], 0, t, k_f)
+      loss = loss + aux['loss_forward']
+    if backward:
+      aux['loss_backward'] = term(params, cond, batch['xi'], batch['xnext'], 1, t, k_b)
+      loss = loss + aux['loss_backward']
+    if mask_weight > 0:
+      mb, m = losses.mask_loss(models.mask_logits(params, cond.z_align).astype(jnp.float32),
+                               batch['change_mask'], patch)
+      aux.update(mask_bce=mb, mask_iou=m['mask_iou'])
+      loss = loss + mask_weight * mb
+    return loss, aux
+  return loss_fn
+
+
+def make_policy_loss(models, head: str = 'policy'):
+  """Imitation of the oracle primitive: 'policy' F(x_i, x_{i+1}); 'abstract' (prompt, x_i)."""
+  if head not in ('policy', 'abstract'):
+    raise ValueError(f"policy head must be 'policy' or 'abstract', got {head!r}")
+
+  def loss_fn(params, batch, rng):
+    del rng
+    if head == 'policy':
+      logits = models.policy_apply(params, batch['xi'], batch['xnext'])
+    else:
+      logits = models.abstract_apply(params, batch['xi'], Prompt.from_batch(batch))
+    logits = jax.tree.map(lambda x: x.astype(jnp.float32), logits)
+    loss, m = models.policy_loss(logits, batch['action'], batch['yaw_symmetry'])
+    err = jnp.abs(models.decode(logits) - batch['action'])
+    aux = dict(m)
+    aux.update(pos_err=jnp.mean(err[:, jnp.array([0, 1, 3, 4])]))
+    return loss, aux
+  return loss_fn
+
+
+def make_loss(stage: str, models, c):
+  """The stage's loss from the train config c (experiments/configs/train.py)."""
+  if stage == 'align':
+    return make_align_loss(models, c.align.bce_weight, c.align.dice_weight)
+  if stage == 'diffusion':
+    return make_diffusion_loss(models, c.diffusion.forward, c.diffusion.backward, c.diffusion.mask_weight)
+  if stage == 'policy':
+    return make_policy_loss(models, c.policy.head)
+  raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")
+
+
+def ema_decay(stage: str, c) -> float:
+  return float(c[stage].ema_decay)

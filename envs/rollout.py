@@ -1,0 +1,112 @@
+"""Batched oracle rollouts on device: keyframe chains, change masks, sub-prompts.
+
+`make_rollout_fn(env)` returns one jitted function keys [B] -> chain dict (docs/data_format.md lists
+every field). The batch is sharded along its first axis over a Mesh of all visible devices, so the same
+call runs unchanged on one CPU, one GPU or many.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from envs.tabletop import env as envlib
+from envs.tabletop.tasks import base
+
+# An object counts as moved between keyframes when it travelled or turned this much.
+MOVED_DIST = 2e-3
+MOVED_YAW = np.deg2rad(2.0)
+
+
+def moved_slots(pos_a, yaw_a, pos_b, yaw_b, active):
+  """bool [Kp]: pickables that moved between two keyframes."""
+  dist = jnp.linalg.norm(pos_b - pos_a, axis=-1)
+  turn = jnp.abs(base.wrap_angle(yaw_b - yaw_a))
+  return active & ((dist > MOVED_DIST) | (turn > MOVED_YAW))
+
+
+def change_mask(ids_a, ids_b, moved):
+  """bool [V, H, W]: pixels showing a moved object in either frame (from object ids, not RGB)."""
+  moved_ids = jnp.concatenate([jnp.zeros((1,), bool), moved])  # id 0 = background never moves
+  lut = jnp.zeros((256,), bool).at[: moved_ids.shape[0]].set(moved_ids)
+  return lut[ids_a.astype(jnp.int32)] | lut[ids_b.astype(jnp.int32)]
+
+
+def episode_rollout(env: envlib.TabletopEnv, key):
+  """One oracle episode (unbatched): reset, then N oracle steps in a scan."""
+  n = env.max_oracle_steps
+  kp = env.num_pickable
+  ls = env.cfg.subprompt_len
+  state0 = env.reset(key)
+
+  def body(state, _):
+    obj = env.obj_state(state)
+    action = env.task.oracle(state.spec, obj, state.progress)
+    sub = env.task.subprompt(state.spec, obj, state.progress, ls)
+    new = env.step(state, action)
+    new_obj = env.obj_state(new)
+    valid = ~state.done
+    moved = moved_slots(obj.pos, obj.yaw, new_obj.pos, new_obj.yaw, state.spec.active[:kp]) & valid
+    out = {
+        'frames': new.obs['rgb'], 'frame_ids': new.obs['ids'],
+        'actions': jnp.where(valid, action, 0.0), 'action_valid': valid,
+        'change_mask': change_mask(state.obs['ids'], new.obs['ids'], moved),
+        'moved': moved,
+        'sub_tokens': sub[0], 'sub_img_ref': sub[1], 'sub_mask': sub[2] & valid,
+        'obj_pos': new_obj.pos, 'obj_yaw': new_obj.yaw,
+        'unsettled': new.info['unsettled'] & valid,
+        'clipped': new.info['clipped'] & valid,
+    }
+    return new, out
+
+  final, seq = jax.lax.scan(body, state0, None, length=n)
+  obj0 = env.obj_state(state0)
+  first = lambda x: x[None]
+  chain = {
+      'frames': jnp.concatenate([first(state0.obs['rgb']), seq['frames']], 0),
+      'frame_ids': jnp.concatenate([first(state0.obs['ids']), seq['frame_ids']], 0),
+      'frame_valid': jnp.concatenate([jnp.ones((1,), bool), seq['action_valid']], 0),
+      'actions': seq['actions'], 'action_valid': seq['action_valid'],
+      'change_mask': seq['change_mask'], 'moved': seq['moved'],
+      'sub_tokens': seq['sub_tokens'], 'sub_img_ref': seq['sub_img_ref'], 'sub_mask': seq['sub_mask'],
+      'obj_pos': jnp.concatenate([first(obj0.pos), seq['obj_pos']], 0),
+      'obj_yaw': jnp.concatenate([first(obj0.yaw), seq['obj_yaw']], 0),
+      'unsettled': seq['unsettled'], 'clipped': seq['clipped'],
+      'prompt_tokens': state0.spec.prompt_tokens, 'prompt_img_ref': state0.spec.prompt_img_ref,
+      'prompt_mask': state0.spec.prompt_mask,
+      'bank_images': state0.bank_images, 'bank_mask': state0.bank_mask,
+      'shape': state0.spec.shape, 'texture': state0.spec.texture, 'active': state0.spec.active,
+      'init_pose': state0.spec.init_pose,
+      'success': final.info['success'], 'failure': final.info['failure'],
+      'num_steps': final.info['steps'],
+      'sampling_failed': state0.spec.sampling_failed, 'sampling_tries': state0.spec.sampling_tries,
+  }
+  return chain
+
+
+def device_mesh() -> Mesh:
+  return Mesh(np.array(jax.devices()), ('data',))
+
+
+def episode_keys(task: str, level: str, split: str, seed: int, start: int, count: int):
+  idx = jnp.arange(start, start + count)
+  return jax.vmap(lambda i: envlib.episode_key(task, level, split, seed, i))(idx)
+
+
+def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None):
+  """jitted keys [B] -> chain dict with leading axis B, sharded over `mesh` (default: all devices)."""
+  mesh = mesh or device_mesh()
+  sharding = NamedSharding(mesh, P('data'))
+  batched = jax.vmap(functools.partial(episode_rollout, env))
+  jitted = jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
+
+  def run(keys):
+    b = keys.shape[0]
+    if b % mesh.size:
+      raise ValueError(f'batch {b} must be a multiple of the device count {mesh.size}')
+    return jitted(jax.device_put(keys, sharding))
+
+  return run

@@ -1,0 +1,97 @@
+"""python -m experiments.bench_train [--config=experiments/configs/train.py:tiny|gpu] [--steps N] [--json FILE]
+
+Examples/s, step time and model FLOPs utilisation of each stage's update on synthetic batches of the
+configured global batch. FLOPs: the compiled update's own count (XLA cost_analysis); peak: a large
+bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) / peak.
+"""
+import time
+
+from absl import app, flags
+
+from experiments import cli
+
+_CONFIG = cli.define_config('train')
+_STEPS = flags.DEFINE_integer('steps', 5, 'timed updates per stage (after one warm-up)')
+_STAGES = flags.DEFINE_list('stages', ['align', 'diffusion', 'policy'], 'stages to time')
+_MATMUL = flags.DEFINE_integer('matmul', None, 'peak matmul size (default 8192 on GPU, 1024 on CPU)')
+_JSON = flags.DEFINE_string('json', None, 'write the results here')
+
+
+def _flops(compiled) -> float:
+  ca = compiled.cost_analysis()
+  if isinstance(ca, (list, tuple)):
+    ca = ca[0] if ca else {}
+  return float((ca or {}).get('flops', 0.0))
+
+
+def peak_flops(n: int) -> float:
+  import jax
+  import jax.numpy as jnp
+  a = jnp.ones((n, n), jnp.bfloat16)
+  f = jax.jit(lambda x: x @ x)
+  f(a).block_until_ready()
+  reps = 5
+  t = time.perf_counter()
+  for _ in range(reps):
+    out = f(a)
+  out.block_until_ready()
+  return 2.0 * n ** 3 * reps / (time.perf_counter() - t)
+
+
+def bench_stage(c, stage: str, steps: int) -> dict:
+  import jax
+  import jax.numpy as jnp
+  from cotdiff_jax import models as models_lib
+  from cotdiff_jax.train import optim, sharding, source, stages, state as state_lib
+  from experiments.configs import train as T
+  mcfg = T.resolve(c)
+  models = models_lib.make_models(mcfg)
+  mesh = sharding.make_mesh()
+  gb = sharding.global_batch_size(c.per_device_batch, mesh)
+  params = stages.stage_params(stage, models.init(jax.random.key(0)), c.policy.head)
+  tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params, c.diffusion.freeze_align))
+  st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
+  compute = jnp.bfloat16 if mcfg.dtype == 'bfloat16' else jnp.float32
+  update = state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh)
+  batch = sharding.shard_batch(source.SyntheticSource(c.env, 8, 0, 0, gb).batch(0), mesh)
+  t = time.perf_counter()
+  compiled = update.lower(st, batch).compile()
+  compile_s = time.perf_counter() - t
+  flops = _flops(compiled)
+  st, m = compiled(st, batch)
+  jax.block_until_ready(m)
+  t = time.perf_counter()
+  for _ in range(steps):
+    st, m = compiled(st, batch)
+  jax.block_until_ready(m)
+  step_s = (time.perf_counter() - t) / steps
+  return dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
+              flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype)
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  c.data.source = 'synthetic'
+  from experiments.configs import train as T
+  T.validate(c)
+  import jax
+  n = _MATMUL.value or (8192 if jax.default_backend() == 'gpu' else 1024)
+  peak = peak_flops(n)
+  rows = []
+  for stage in _STAGES.value:
+    r = bench_stage(c, stage, _STEPS.value)
+    r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0
+    rows.append(r)
+    print(f'{stage:10s} batch {r["global_batch"]:5d}  {r["examples_per_s"]:9.1f} ex/s  step '
+          f'{1e3 * r["step_s"]:8.2f} ms  {r["flops_per_step"] / 1e9:8.2f} GFLOP  MFU {100 * r["mfu"]:5.1f}%  '
+          f'(compile {r["compile_s"]:.1f} s)', flush=True)
+  out = dict(device=cli.device_description(), preset=c.preset, peak_flops=peak, peak_matmul=n,
+             commit=cli.git_commit(), command=cli.command_line(), stages=rows)
+  print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s on {out["device"]}')
+  if _JSON.value:
+    cli.write_json(_JSON.value, out)
+
+
+if __name__ == '__main__':
+  app.run(main)

@@ -1,0 +1,173 @@
+"""Training config shared by the three stages (pretrain_align, finetune_diffusion, train_policy).
+
+Presets: 'tiny' (the CPU default every command runs with; 32x64 images, minutes) and 'gpu' (one GPU,
+64x128, bf16 compute). Pick with --config=experiments/configs/train.py:gpu, override any field with
+--config.a.b=value. `validate(c)` raises ValueError naming the field and its allowed range, before any
+work starts. `resolve(c)` returns the model config with the stage options copied in (the stage options
+are the one place frame concat, condition dropout and the backward term are set).
+
+Directories: <workdir>/<stage>/ckpt (orbax) and <workdir>/<stage>/logs (JSONL + TensorBoard), unless
+ckpt.dir / log_dir name others. Stage names: 'align' (stage 1), 'diffusion' (stage 2), 'policy'.
+"""
+from __future__ import annotations
+
+import os
+
+import ml_collections
+
+from cotdiff_jax.train import optim
+from envs.tabletop import config as envcfg
+from experiments.configs import model as model_configs
+
+PRESETS = ('tiny', 'gpu')
+STAGES = ('align', 'diffusion', 'policy')
+POLICY_HEADS = ('policy', 'abstract')
+SOURCES = ('auto', 'ondevice', 'dataset', 'synthetic')
+
+
+def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
+  if preset not in PRESETS:
+    raise ValueError(f'train preset must be one of {PRESETS}, got {preset!r}')
+  c = ml_collections.ConfigDict()
+  c.preset = preset
+  c.workdir = os.path.join('runs', preset)
+  c.seed = 0
+  c.model = model_configs.model_config(preset)
+  c.env = envcfg.env_config('rearrange', 'L1')
+  c.env.height, c.env.width = c.model.height, c.model.width
+
+  c.data = ml_collections.ConfigDict()
+  # 'auto': the dataset dirs when given, else on-device rollouts; 'synthetic' is a moving-squares
+  # stand-in with the chain format (tests, and machines where the physics cannot run).
+  c.data.source = 'auto'
+  c.data.tasks = ('rearrange',)
+  c.data.level = 'L1'
+  c.data.dirs = ()                  # experiments.generate_data output dirs (train split only)
+  c.data.episodes_per_refresh = 16  # per task; refresh r uses episode indices [r*E, (r+1)*E)
+  c.data.refresh_every = 200        # steps between refreshes (0 = never refresh)
+  c.data.seed = 0
+
+  c.steps = 300
+  c.per_device_batch = 16
+  c.optim = optim.optim_config()
+  c.optim.lr = 1e-3
+  c.optim.warmup_steps = 20
+  c.optim.total_steps = c.get_ref('steps')
+  c.ckpt = ml_collections.ConfigDict(dict(dir='', keep=3, every=100))
+  c.log_dir = ''
+  c.log_every = 10
+
+  c.align = ml_collections.ConfigDict(dict(bce_weight=1.0, dice_weight=1.0, ema_decay=0.99))
+  c.diffusion = ml_collections.ConfigDict(dict(
+      stage1_ckpt='auto',           # 'auto' = <workdir>/align/ckpt if it exists, '' = none
+      freeze_align=True,            # keep S (vision, prompt encoder, alignment, mask head) frozen
+      forward=True, backward=True,  # Eq. 2's two terms (ablations switch either off)
+      frame_concat=True,
+      cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
+      mask_weight=0.0,              # keep the stage-1 mask loss while S is fine-tuned
+      ema_decay=0.99,
+      grid_every=100,               # PNG grid of generated chains vs ground truth (0 = off)
+      grid_episodes=2,
+  ))
+  c.policy = ml_collections.ConfigDict(dict(head='policy', ema_decay=0.99))
+
+  if preset == 'gpu':
+    c.model.dtype = 'bfloat16'
+    c.data.tasks = ('rearrange', 'rearrange_then_restore', 'same_texture', 'same_shape',
+                    'manipulate_old_neighbor', 'pick_in_order_then_restore',
+                    'sweep_without_exceeding', 'sweep_without_touching')
+    c.data.episodes_per_refresh = 256
+    c.data.refresh_every = 1000
+    c.steps = 20_000
+    c.per_device_batch = 64
+    c.optim.lr = 3e-4
+    c.optim.warmup_steps = 500
+    c.ckpt.every = 2000
+    c.log_every = 50
+    c.align.ema_decay = 0.999
+    c.diffusion.ema_decay = 0.9999
+    c.diffusion.grid_every = 2000
+    c.diffusion.grid_episodes = 4
+    c.policy.ema_decay = 0.999
+  return c
+
+
+def stage_dirs(c, stage: str) -> tuple[str, str]:
+  """(checkpoint dir, log dir) of a stage."""
+  root = os.path.join(c.workdir, stage)
+  return (c.ckpt.dir or os.path.join(root, 'ckpt'), c.log_dir or os.path.join(root, 'logs'))
+
+
+def resolve(c) -> ml_collections.ConfigDict:
+  """The model config with the stage-2 options copied in."""
+  m = c.model.copy_and_resolve_references()
+  d = c.diffusion
+  m.unet.frame_concat = bool(d.frame_concat)
+  m.diffusion.bidirectional = bool(d.backward)
+  m.diffusion.cond_dropout = ml_collections.ConfigDict(dict(d.cond_dropout))
+  m.views = tuple(c.env.views)
+  model_configs.validate_model_config(m)
+  return m
+
+
+def validate(c, stage: str | None = None) -> None:
+  """Raises ValueError naming the field and its allowed range."""
+  def bad(field, value, allowed):
+    raise ValueError(f'train config: {field}={value!r} is invalid; allowed: {allowed}')
+
+  if stage is not None and stage not in STAGES:
+    bad('stage', stage, STAGES)
+  envcfg.validate_env_config(c.env)
+  for f in ('height', 'width', 'prompt_len'):
+    if c.model[f] != c.env[f]:
+      bad(f'model.{f}', c.model[f], f'equal to env.{f}={c.env[f]} (the images the data is made with)')
+  if tuple(c.model.views) != tuple(c.env.views):
+    bad('model.views', tuple(c.model.views), f'equal to env.views={tuple(c.env.views)}')
+  model_configs.validate_model_config(c.model)
+  d = c.data
+  if d.source not in SOURCES:
+    bad('data.source', d.source, SOURCES)
+  if not d.tasks or any(t not in envcfg.TASKS for t in d.tasks):
+    bad('data.tasks', tuple(d.tasks), f'a non-empty tuple of {envcfg.TASKS}')
+  if d.source == 'dataset' and not d.dirs:
+    bad('data.dirs', tuple(d.dirs), "at least one dataset dir when data.source='dataset'")
+  if not 1 <= d.episodes_per_refresh <= 1 << 16:
+    bad('data.episodes_per_refresh', d.episodes_per_refresh, '[1, 65536]')
+  if d.refresh_every < 0:
+    bad('data.refresh_every', d.refresh_every, '>= 0 (0 = never refresh)')
+  if not isinstance(c.steps, int) or c.steps < 1:
+    bad('steps', c.steps, 'an integer >= 1')
+  if not isinstance(c.per_device_batch, int) or not 1 <= c.per_device_batch <= 4096:
+    bad('per_device_batch', c.per_device_batch, 'an integer in [1, 4096]')
+  optim.validate_optim_config(c.optim)
+  if c.ckpt.keep < 1:
+    bad('ckpt.keep', c.ckpt.keep, '>= 1')
+  if c.ckpt.every < 1:
+    bad('ckpt.every', c.ckpt.every, '>= 1')
+  if c.log_every < 1:
+    bad('log_every', c.log_every, '>= 1')
+  for f in ('bce_weight', 'dice_weight'):
+    if c.align[f] < 0:
+      bad(f'align.{f}', c.align[f], '>= 0')
+  if c.align.bce_weight + c.align.dice_weight <= 0:
+    bad('align.bce_weight', c.align.bce_weight, 'bce_weight + dice_weight > 0')
+  s2 = c.diffusion
+  if not (s2.forward or s2.backward):
+    bad('diffusion.forward', s2.forward, 'forward or backward (or both) on')
+  if s2.freeze_align and s2.mask_weight > 0:
+    bad('diffusion.mask_weight', s2.mask_weight, '0 while diffusion.freeze_align is True')
+  if s2.mask_weight < 0:
+    bad('diffusion.mask_weight', s2.mask_weight, '>= 0')
+  for k, v in s2.cond_dropout.items():
+    if k not in model_configs.CONDITIONS + ('all',) or not 0.0 <= v <= 1.0:
+      bad(f'diffusion.cond_dropout.{k}', v, f'keys in {model_configs.CONDITIONS + ("all",)}, values in [0, 1]')
+  if s2.grid_every < 0:
+    bad('diffusion.grid_every', s2.grid_every, '>= 0 (0 = off)')
+  if not 1 <= s2.grid_episodes <= 16:
+    bad('diffusion.grid_episodes', s2.grid_episodes, '[1, 16]')
+  if c.policy.head not in POLICY_HEADS:
+    bad('policy.head', c.policy.head, POLICY_HEADS)
+  for sec in ('align', 'diffusion', 'policy'):
+    if not 0.0 <= c[sec].ema_decay < 1.0:
+      bad(f'{sec}.ema_decay', c[sec].ema_decay, '[0, 1)')
+  resolve(c)

@@ -1,0 +1,156 @@
+"""Training stages, loop, resume, stage-1 compatibility, config validation and export (CPU, tiny)."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from cotdiff_jax import models as models_lib
+from cotdiff_jax.train import checkpoint, loop, optim, release, source, stages, state as state_lib
+from experiments.configs import train as T
+
+
+def tiny(workdir='/tmp/unused'):
+  c = T.get_config('tiny')
+  c.workdir = str(workdir)
+  m = c.model
+  m.token_width = 16
+  m.heads = 2
+  m.mask_head.hidden = 16
+  m.unet.update(base=8, mults=(1, 2), attn_levels=(1,), heads=2)
+  m.diffusion.update(num_steps=20, sample_steps=2)
+  m.policy.update(conv_widths=(8, 8, 8), conv_out=4, hidden=16, bins_x=8, bins_y=8, bins_yaw=8)
+  c.steps = 4
+  c.per_device_batch = 4
+  c.optim.lr = 3e-3
+  c.optim.warmup_steps = 0
+  c.ckpt.every = 2
+  c.log_every = 2
+  c.data.source = 'synthetic'
+  c.data.episodes_per_refresh = 4
+  c.data.refresh_every = 0
+  c.diffusion.grid_every = 0
+  c.diffusion.stage1_ckpt = ''
+  return c
+
+
+@pytest.mark.parametrize('stage', ['align', 'diffusion', 'policy'])
+def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
+  c = tiny()
+  T.validate(c, stage)
+  models = models_lib.make_models(T.resolve(c))
+  params = stages.stage_params(stage, models.init(jax.random.key(0)), 'policy')
+  batch = source.SyntheticSource(c.env, 4, 0, 0, 8).batch(0)
+  loss_fn = stages.make_loss(stage, models, c)
+  tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params))
+  st = state_lib.make_train_state(params, tx, 0)
+  # A fixed rng so the diffusion loss sees the same noise every step: the drop is from learning only.
+  fixed = lambda p, b, rng: loss_fn(p, b, jax.random.key(1))
+  update = state_lib.make_update_fn(fixed, tx, 0.9)
+  losses = []
+  for _ in range(6):
+    st, m = update(st, batch)
+    losses.append(float(m['loss']))
+  assert all(np.isfinite(losses))
+  assert losses[-1] < losses[0], losses
+
+
+def test_stage1_trains_only_s_and_d():
+  c = tiny()
+  models = models_lib.make_models(T.resolve(c))
+  params = models.init(jax.random.key(0))['planner']
+  mask = stages.trainable_mask('align', params)
+  assert all(jax.tree.leaves(mask['align'])) and not any(jax.tree.leaves(mask['unet']))
+  frozen2 = stages.trainable_mask('diffusion', params, freeze_align=True)
+  assert not any(jax.tree.leaves(frozen2['vision'])) and all(jax.tree.leaves(frozen2['unet']))
+
+
+def test_resume_equals_no_interruption(tmp_path):
+  a = tiny(tmp_path / 'a')
+  full = loop.run_stage(a, 'policy', progress=False)
+  b = tiny(tmp_path / 'b')
+  loop.run_stage(b, 'policy', progress=False, stop_at=3)     # crash after step 3: last save at 2
+  with pytest.raises(FileExistsError, match='--resume'):
+    loop.run_stage(b, 'policy', progress=False)
+  resumed = loop.run_stage(b, 'policy', progress=False, resume=True)
+  assert resumed.step == full.step == 4
+  for x, y in zip(jax.tree.leaves(full.state.params), jax.tree.leaves(resumed.state.params)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+  for x, y in zip(jax.tree.leaves(full.state.ema_params), jax.tree.leaves(resumed.state.ema_params)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+  lines = [json.loads(l) for l in open(os.path.join(resumed.log_dir, 'metrics.jsonl'))]
+  assert [l['step'] for l in lines] == [2, 4]
+  assert '4' in resumed.summary and 'checkpoint' in resumed.summary
+
+
+def _fake_ckpt(directory, stage, c, params):
+  mgr = checkpoint.open_manager(str(directory), keep=1, every=1)
+  st = state_lib.make_train_state(params, optax.sgd(0.1), 0)
+  meta = loop.stage_meta(c, stage, T.resolve(c), 4, command='test')
+  checkpoint.save(mgr, 1, st, meta, force=True)
+  mgr.wait_until_finished()
+  mgr.close()
+
+
+def test_stage2_refuses_incompatible_stage1_checkpoint(tmp_path):
+  other = tiny(tmp_path)
+  other.model.token_width = 32
+  _fake_ckpt(tmp_path / 'align' / 'ckpt', 'align', other, {'w': jnp.ones((2,))})
+  c = tiny(tmp_path)
+  c.diffusion.stage1_ckpt = 'auto'
+  models = models_lib.make_models(T.resolve(c))
+  meta = loop.stage_meta(c, 'diffusion', T.resolve(c), 4)
+  with pytest.raises(ValueError, match='model_config.token_width: 32 != 16'):
+    loop.init_stage_params(c, 'diffusion', models, T.resolve(c), meta)
+
+
+@pytest.mark.parametrize('field, value, match', [
+    ('steps', 0, 'steps=0'),
+    ('per_device_batch', 0, 'per_device_batch'),
+    ('policy.head', 'susie', 'policy.head'),
+    ('data.tasks', ('nope',), 'data.tasks'),
+    ('diffusion.ema_decay', 1.0, r'diffusion.ema_decay=1.0 is invalid; allowed: \[0, 1\)'),
+    ('model.height', 64, 'model.height=64 .*env.height=32'),
+])
+def test_config_validation_names_the_field(field, value, match):
+  c = tiny()
+  node = c
+  *parents, leaf = field.split('.')
+  for p in parents:
+    node = node[p]
+  node[leaf] = value
+  with pytest.raises(ValueError, match=match):
+    T.validate(c)
+
+
+def test_both_eq2_terms_off_is_refused():
+  c = tiny()
+  c.diffusion.forward = c.diffusion.backward = False
+  with pytest.raises(ValueError, match='diffusion.forward'):
+    T.validate(c)
+
+
+def test_presets_validate():
+  for p in T.PRESETS:
+    T.validate(T.get_config(p))
+
+
+@pytest.mark.parametrize('dtype', ['bfloat16', 'float32'])
+def test_export_round_trip(tmp_path, dtype):
+  c = tiny(tmp_path)
+  params = {'a': {'k': jnp.linspace(-2, 2, 12).reshape(3, 4)}, 'b': jnp.arange(3, dtype=jnp.int32)}
+  _fake_ckpt(tmp_path / 'ck', 'diffusion', c, params)
+  m = release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype=dtype)
+  got, m2 = release.load_release(str(tmp_path / 'rel'))
+  assert m == m2 and m['steps'] == 1 and m['stage'] == 'diffusion' and m['env_hash']
+  assert m['config']['steps'] == c.steps and m['command'] == 'test'
+  tol = 1e-2 if dtype == 'bfloat16' else 0
+  np.testing.assert_allclose(got['a']['k'], np.asarray(params['a']['k']), atol=tol)
+  np.testing.assert_array_equal(got['b'], np.arange(3))
+  with open(tmp_path / 'rel' / 'params.npz', 'ab') as f:
+    f.write(b'x')
+  with pytest.raises(ValueError, match='sha256'):
+    release.load_release(str(tmp_path / 'rel'))
