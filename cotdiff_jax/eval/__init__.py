@@ -1,0 +1,193 @@
+"""Closed-loop evaluation, as a library (experiments.evaluate and experiments.quickstart call it).
+
+  models, params, provenance = load_everything(eval_cfg)     # checkpoints, or fresh weights (flagged)
+  result = evaluate(eval_cfg, models, params, tasks, settings_from_config(eval_cfg), records_dir)
+
+Modules: rollouts (batched closed-loop episodes -> record arrays), records (npz + json per-episode
+records), tables (success per task / family, Wilson intervals, markdown). docs/evaluation.md.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+
+import numpy as np
+
+
+def parse_tasks(spec: str):
+  """'rearrange,same_shape' | 'family:reasoning' | 'reasoning' | 'all' -> task names. A task name wins
+  over the family of the same name ('rearrange' is the task; 'family:rearrange' both rearrange tasks)."""
+  from envs.tabletop import config as envcfg
+  out = []
+  for part in spec.split(','):
+    part = part.strip()
+    fam = part.removeprefix('family:')
+    if part == 'all':
+      out += list(envcfg.TASKS)
+    elif part in envcfg.TASKS:
+      out.append(part)
+    elif fam in envcfg.FAMILIES:
+      out += [t for t in envcfg.TASKS if envcfg.FAMILY_OF_TASK[t] == fam]
+    else:
+      raise ValueError(f'unknown task or family {part!r}; tasks: {envcfg.TASKS}, families: {envcfg.FAMILIES}')
+  return tuple(dict.fromkeys(out))
+
+
+def _ckpt_dir(c, which: str) -> str:
+  v = c.ckpt[which]
+  if v != 'auto':
+    return v
+  stage = {'planner': 'diffusion', 'policy': 'policy', 'abstract': 'abstract'}[which]
+  d = os.path.join(c.workdir, stage, 'ckpt')
+  return d if os.path.isdir(d) else ''
+
+
+def _count(tree) -> int:
+  import jax
+  return int(sum(np.size(x) for x in jax.tree.leaves(tree)))
+
+
+def _provenance(tree, directory, meta) -> dict:
+  """Parameter count, training steps and data of one tree (from its checkpoint metadata)."""
+  if not directory:
+    return {'source': 'fresh', 'params': _count(tree)}
+  keep = ('stage', 'step', 'git_commit', 'env_config_hash', 'saved_at', 'tasks', 'global_batch',
+          'policy_head')
+  out = {'source': os.path.abspath(directory), 'params': _count(tree)}
+  out.update({k: meta.get(k) for k in keep if k in meta})
+  tc = meta.get('train_config') or {}
+  if tc:
+    out['data'] = tc.get('data')
+    out['train_seed'] = tc.get('seed')
+    out['examples_seen'] = (meta.get('step') or 0) * (meta.get('global_batch') or 0)
+  return out
+
+
+def load_everything(c, trees=('planner', 'policy', 'abstract')):
+  """(models, params, provenance) of `trees`: checkpoints where present, fresh weights elsewhere.
+  The model config comes from the first checkpoint found (any of the three), else c.model."""
+  import jax
+  import ml_collections
+
+  from cotdiff_jax import models as models_lib
+  from cotdiff_jax.train import checkpoint
+  loaded = {}
+  for which in ('planner', 'policy', 'abstract'):
+    d = _ckpt_dir(c, which)
+    loaded[which] = (d, *checkpoint.load_params(d, c.ckpt.which)) if d else (d, None, {})
+  heads = {'policy': 'policy', 'abstract': 'abstract'}
+  for which, head in heads.items():
+    got = loaded[which][2].get('policy_head')
+    if got is not None and got != head:
+      raise ValueError(f'checkpoint {loaded[which][0]} holds policy head {got!r}, expected {head!r} '
+                       f'(set ckpt.{which} to the right directory)')
+  model_cfg = c.model
+  for which in ('planner', 'policy', 'abstract'):
+    meta = loaded[which][2]
+    if meta.get('model_config'):
+      model_cfg = ml_collections.ConfigDict(meta['model_config'])
+      env = meta.get('env_config') or {}
+      # Evaluate with the images and physics the models were trained with.
+      for k in ('height', 'width', 'prompt_len', 'subprompt_len'):
+        if k in env:
+          c.env[k] = env[k]
+      if 'physics' in env:
+        c.env.physics = ml_collections.ConfigDict(env['physics'])
+      break
+  model_cfg = model_cfg.copy_and_resolve_references()
+  if c.views:
+    views = tuple(v.strip() for v in c.views.split(','))
+    if views != tuple(model_cfg.views) and any(loaded[w][0] for w in loaded):
+      raise ValueError(f'--views {views} differs from the views the checkpoints were trained with '
+                       f'{tuple(model_cfg.views)}: train single-view models to evaluate single-view')
+    model_cfg.views = views
+  model_cfg.views = tuple(model_cfg.views)
+  models = models_lib.make_models(model_cfg)
+  inits = {'planner': models.init_planner, 'policy': models.init_policy, 'abstract': models.init_abstract}
+  keys = dict(zip(inits, jax.random.split(jax.random.PRNGKey(c.init_seed), 3)))
+  params, prov = {}, {}
+  for which, (d, p, meta) in loaded.items():
+    if which not in trees:
+      continue
+    # Fresh weights only where a checkpoint is missing; a jitted init compiles faster than eager runs.
+    params[which] = jax.tree.map(np.asarray, p) if p is not None else jax.jit(inits[which])(keys[which])
+    prov[which] = _provenance(params[which], d, meta)
+  return models, params, prov
+
+
+def settings_from_config(c, steps=None, weights=None):
+  from cotdiff_jax import planner as planner_lib
+  p = c.planner
+  return planner_lib.PlannerSettings(
+      steps=(steps if steps is not None else p.steps) or None,
+      eta=None if p.eta < 0 else float(p.eta),
+      weights=tuple(weights) if weights is not None else (tuple(p.weights) or None))
+
+
+_ENVS = {}
+
+
+def _env(c, task: str):
+  """One env object per (task, level, env config, views): its compiled physics is reused (a sweep)."""
+  from experiments.configs import eval as eval_configs
+  key = (task, c.level, c.env.to_json(), tuple(c.model.views))
+  if key not in _ENVS:
+    _ENVS[key] = eval_configs.make_eval_env(c, task, c.level)
+  return _ENVS[key]
+
+
+def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress: bool = True) -> dict:
+  """Every (task, seed): closed-loop episodes -> outcomes, timing, failure tallies; then the summary."""
+  from cotdiff_jax import planner as planner_lib
+  from cotdiff_jax.eval import records, rollouts, tables
+  from experiments.configs import eval as eval_configs
+  c.model = models.cfg
+  probe = None
+  if c.metric_nets and c.method in planner_lib.GENERATIVE:
+    from cotdiff_jax.metrics import validate as metric_validate
+    probe = metric_validate.load_metric_nets(c.metric_nets)   # checksummed and validated, or raises
+  outcomes, timing, failures = [], {}, {}
+  for task in tasks:
+    env = _env(c, task)
+    loop = planner_lib.make_closed_loop(env, models, c.method, settings)
+    for seed in c.seeds:
+      arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
+                                         record_images=bool(records_dir and c.record_images) or (
+                                             probe is not None),
+                                         progress=progress)
+      if probe is not None and c.method in planner_lib.GENERATIVE:
+        arrays['reach_error'] = rollouts.probe_reach_error(arrays, probe['decode_fn'])
+      outcomes.append(tables.outcome_of(arrays, task, seed))
+      timing[f'{task}/s{seed}'] = rollouts.timing_summary(tm)
+      for k, v in records.tally_failures(arrays['failure'], arrays['success']).items():
+        failures[k] = failures.get(k, 0) + v
+      if records_dir:
+        records.save_records(records_dir, records.record_name(c.method, task, c.level, seed), arrays, {
+            'method': c.method, 'task': task, 'level': c.level, 'split': rollouts.SPLIT, 'seed': int(seed),
+            'episodes': c.episodes, 'views': list(models.cfg.views), 'env_config_hash': env.cfg._key,
+            'planner': settings_dict(loop.settings.resolve(models.cfg))})
+  summary = tables.summarize(outcomes)
+  eps = [t['episodes_per_second'] for t in timing.values() if np.isfinite(t['episodes_per_second'])]
+  lat = [t['plan_step_seconds_mean'] for t in timing.values() if np.isfinite(t['plan_step_seconds_mean'])]
+  return {'summary': summary, 'outcomes': outcomes, 'timing': timing, 'failures': failures,
+          'episodes_per_second': float(np.mean(eps)) if eps else None,
+          'plan_step_seconds': float(np.mean(lat)) if lat else None}
+
+
+def settings_dict(s):
+  return {'steps': s.steps, 'eta': s.eta, 'weights': list(s.weights), 'levels': [list(l) for l in s.levels]}
+
+
+def parse_sweep(spec: str):
+  """'steps=5,10;weights=1:1,1:2' -> list of (steps, weights) combinations."""
+  axes = {'steps': [None], 'weights': [None]}
+  for part in filter(None, (p.strip() for p in spec.split(';'))):
+    name, _, values = part.partition('=')
+    name = name.strip()
+    if name == 'steps':
+      axes['steps'] = [int(v) for v in values.split(',')]
+    elif name == 'weights':
+      axes['weights'] = [tuple(float(w) for w in v.split(':')) for v in values.split(',')]
+    else:
+      raise ValueError(f'sweep axis must be steps or weights, got {name!r}')
+  return list(itertools.product(axes['steps'], axes['weights']))

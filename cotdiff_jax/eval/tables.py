@@ -1,0 +1,93 @@
+"""Success aggregation: per task, per family (rearrange, reasoning, constraints) and overall.
+
+Input: one outcome per (task, seed) (`outcome_of(arrays, task, seed)`), so aggregation runs on saved
+records as well as on fresh evaluations. Per task: the mean and sample std over seeds of the seed's
+success rate, and a Wilson 95% interval of all its episodes pooled. Per family / overall: a seed's rate
+is the mean of its tasks' rates (every task weighs the same, as in the paper's family averages); the
+Wilson interval pools the family's episodes. Clipped fraction = clipped actions / executed actions;
+reach error = mean over valid steps with a known target (None = n/a).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cotdiff_jax.metrics import stats
+from envs.tabletop import config as envcfg
+
+FAMILIES = envcfg.FAMILIES + ('overall',)
+
+
+def outcome_of(arrays: dict, task: str, seed: int) -> dict:
+  valid = np.asarray(arrays['valid'], bool)
+  reach = np.asarray(arrays['reach_error'], np.float64)[valid]
+  reach = reach[np.isfinite(reach)]
+  return {'task': task, 'seed': int(seed), 'episodes': int(arrays['success'].shape[0]),
+          'successes': int(np.asarray(arrays['success']).sum()),
+          'actions': int(valid.sum()), 'clipped': int(np.asarray(arrays['clipped'])[valid].sum()),
+          'reach_sum': float(reach.sum()), 'reach_count': int(reach.size)}
+
+
+def _block(outcomes: list[dict], tasks: list[str]) -> dict:
+  seeds = sorted({o['seed'] for o in outcomes})
+  by = {(o['task'], o['seed']): o for o in outcomes}
+  rates = []
+  for s in seeds:
+    per_task = [by[(t, s)]['successes'] / by[(t, s)]['episodes'] for t in tasks if (t, s) in by]
+    if per_task:
+      rates.append(float(np.mean(per_task)))
+  succ = sum(o['successes'] for o in outcomes)
+  n = sum(o['episodes'] for o in outcomes)
+  mean, std = stats.mean_std(rates)
+  low, high = stats.wilson_interval(succ, n)
+  actions = sum(o['actions'] for o in outcomes)
+  rc = sum(o['reach_count'] for o in outcomes)
+  return {
+      'mean': mean, 'std': None if math.isnan(std) else std, 'seeds': len(rates), 'per_seed': rates,
+      'episodes': n, 'successes': succ, 'wilson_low': low, 'wilson_high': high,
+      'clipped_fraction': (sum(o['clipped'] for o in outcomes) / actions) if actions else None,
+      'reach_error': (sum(o['reach_sum'] for o in outcomes) / rc) if rc else None,
+      'tasks': list(tasks),
+  }
+
+
+def summarize(outcomes: list[dict]) -> dict:
+  """{'tasks': {task: block}, 'families': {family|'overall': block}} (families without tasks omitted)."""
+  if not outcomes:
+    raise ValueError('no outcomes to summarize')
+  tasks = sorted({o['task'] for o in outcomes}, key=lambda t: envcfg.TASKS.index(t))
+  out = {'tasks': {}, 'families': {}}
+  for t in tasks:
+    out['tasks'][t] = _block([o for o in outcomes if o['task'] == t], [t])
+  for fam in FAMILIES:
+    ft = [t for t in tasks if fam == 'overall' or envcfg.FAMILY_OF_TASK[t] == fam]
+    if ft:
+      out['families'][fam] = _block([o for o in outcomes if o['task'] in ft], ft)
+  return out
+
+
+def _fmt(b: dict) -> str:
+  std = f' ± {100 * b["std"]:.1f}' if b['std'] is not None else ''
+  return f'{100 * b["mean"]:.1f}{std} [{100 * b["wilson_low"]:.0f}, {100 * b["wilson_high"]:.0f}]'
+
+
+def markdown(rows: dict) -> str:
+  """rows: {method: summary} -> a markdown table of success % (mean ± std over seeds [Wilson 95%])."""
+  cols = []
+  for s in rows.values():
+    for k in list(s['tasks']) + list(s['families']):
+      if k not in cols:
+        cols.append(k)
+  head = '| method | ' + ' | '.join(cols) + ' | clipped | reach err (m) |'
+  lines = [head, '|' + '---|' * (len(cols) + 3)]
+  for name, s in rows.items():
+    cells = []
+    for c in cols:
+      b = s['tasks'].get(c) or s['families'].get(c)
+      cells.append(_fmt(b) if b else '')
+    ov = s['families']['overall']
+    clip = f'{100 * ov["clipped_fraction"]:.1f}%' if ov['clipped_fraction'] is not None else 'n/a'
+    reach = f'{ov["reach_error"]:.3f}' if ov['reach_error'] is not None else 'n/a'
+    lines.append(f'| {name} | ' + ' | '.join(cells) + f' | {clip} | {reach} |')
+  return '\n'.join(lines)

@@ -1,0 +1,207 @@
+"""The receding-horizon closed loop: at every step a subgoal image, then a primitive, then an env step.
+
+    loop = make_closed_loop(env, models, method, PlannerSettings(steps=10))
+    states = loop.reset(keys)                                   # keys [B] = env.episode_key(...)
+    plan = loop.plan(params, states, x0, step_keys)             # one plan step for the whole batch
+    states = loop.step(states, plan['action'])
+
+Methods (the rows of the paper's Tables 1-2):
+  cotdiff          subgoal = E(x_0, x_i, P) sampled by guided DDIM (alignment S on), action = F(x_i, subgoal)
+  abstract         VIMA-style baseline: action = A(x_i, P); no subgoal image
+  susie            the same diffusion model with the alignment tokens dropped at every guidance level (the
+                   condition-dropout branch the model was trained with), conditioned on frame + prompt only
+  susie_subprompt  susie, prompted with the task's privileged step-wise sub-prompt of the current state
+  oracle_subgoal   the oracle re-plans from the current state, the env simulates that primitive from a copy
+                   of the state, and its rendered result is the subgoal; F still sees images only
+
+Everything here is batched over episodes (the env is vmapped, the models take [B, ...]) and jitted; the
+plan and the env step are separate compiled functions so the planner's latency per plan step can be timed.
+Sampling noise is drawn per episode from its own key, so an episode's outcome does not depend on which
+other episodes share its batch (exactly so at eta = 0, the default).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cotdiff_jax import models as models_lib
+from cotdiff_jax.diffusion import guidance, samplers
+from envs import rollout
+from envs.tabletop import prompts
+
+METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'oracle_subgoal')
+GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt')
+# Parameter trees each method needs out of {'planner', 'policy', 'abstract'}.
+NEEDS = {'cotdiff': ('planner', 'policy'), 'abstract': ('abstract',), 'susie': ('planner', 'policy'),
+         'susie_subprompt': ('planner', 'policy'), 'oracle_subgoal': ('policy',)}
+_ALIGN = guidance.COND_NAMES.index('align')
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+  """Sampler settings; None = the model config's value."""
+  steps: int | None = None
+  eta: float | None = None
+  weights: tuple | None = None
+  levels: tuple | None = None
+
+  def resolve(self, model_cfg) -> 'PlannerSettings':
+    d = model_cfg.diffusion
+    levels = self.levels if self.levels is not None else d.guidance_levels
+    weights = self.weights if self.weights is not None else d.guidance_weights
+    return PlannerSettings(steps=int(self.steps or d.sample_steps),
+                           eta=float(d.eta if self.eta is None else self.eta),
+                           weights=tuple(float(w) for w in weights),
+                           levels=tuple(tuple(l) for l in levels))
+
+
+def guidance_patterns(levels, use_align: bool) -> np.ndarray:
+  """bool [K+1, 3]; without alignment, the align condition is dropped at every level (SuSIE-style)."""
+  pat = guidance.drop_patterns(levels)
+  if not use_align:
+    pat[:, _ALIGN] = True
+  return pat
+
+
+def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: PlannerSettings,
+                   use_align: bool = True):
+  """f32 [B, V, H, W, 3] in [-1, 1]: guided DDIM from per-episode noise (keys [B])."""
+  s = settings.resolve(models.cfg)
+  chex.assert_equal_shape([x0, xi])
+  chex.assert_axis_dimension(keys, 0, xi.shape[0])
+  cond = models.condition(planner_params, x0, xi, prompt)
+  if not use_align:
+    # Masked out of the UNet's context anyway; zeros make that independent of S's (unused) output.
+    cond = cond.replace(z_align=jnp.zeros_like(cond.z_align))
+  patterns, weights = guidance_patterns(s.levels, use_align), np.asarray(s.weights, np.float32)
+  if np.all(weights == 1.0):
+    # All weights 1: the guided sum telescopes to the conditional pass alone, so run only that one.
+    patterns, weights = patterns[-1:], weights[:0]
+  model_fn = guidance.guided(models.denoiser(planner_params, cond, xi, 0), patterns,
+                             jnp.asarray(weights, jnp.float32))
+  x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), xi.shape[1:], jnp.float32))(keys)
+  return samplers.ddim_sample(model_fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), s.steps,
+                              s.eta, models.cfg.diffusion.prediction, models.cfg.diffusion.clip_x0)
+
+
+def pad_prompt(tokens, img_ref, mask, length: int):
+  """A sub-prompt [.., Ls] padded to the planner's prompt length [.., L]."""
+  pad = length - tokens.shape[-1]
+  if pad < 0:
+    raise ValueError(f'sub-prompt of {tokens.shape[-1]} tokens exceeds the prompt length {length}')
+  widths = [(0, 0)] * (tokens.ndim - 1) + [(0, pad)]
+  return (jnp.pad(tokens, widths, constant_values=prompts.PAD), jnp.pad(img_ref, widths, constant_values=-1),
+          jnp.pad(mask, widths, constant_values=False))
+
+
+def episode_prompt(states, tokens=None, img_ref=None, mask=None) -> models_lib.Prompt:
+  spec = states.spec
+  return models_lib.Prompt(
+      tokens=spec.prompt_tokens if tokens is None else tokens,
+      img_ref=spec.prompt_img_ref if img_ref is None else img_ref,
+      mask=spec.prompt_mask if mask is None else mask,
+      bank_images=states.bank_images, bank_mask=states.bank_mask)
+
+
+@functools.lru_cache(maxsize=None)
+def _env_fns(env):
+  """Compiled batched reset / step / object positions / oracle action, shared by every loop of an env
+  (a sweep over sampler settings then compiles the physics once)."""
+  reset = jax.jit(jax.vmap(env.reset))
+  step = jax.jit(jax.vmap(env.step))
+  obj_pos = jax.jit(lambda states: jax.vmap(env.obj_state)(states).pos)
+  oracle = jax.jit(jax.vmap(lambda s: env.task.oracle(s.spec, env.obj_state(s), s.progress)))
+  return reset, step, obj_pos, oracle
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ClosedLoop:
+  env: Any
+  models: Any
+  method: str
+  settings: PlannerSettings
+
+  # ---- compiled pieces ----
+  @property
+  def reset(self):
+    return _env_fns(self.env)[0]
+
+  @property
+  def step(self):
+    return _env_fns(self.env)[1]
+
+  @property
+  def obj_pos(self):
+    return _env_fns(self.env)[2]
+
+  @property
+  def _oracle_action(self):
+    return _env_fns(self.env)[3]
+
+  @functools.cached_property
+  def _act(self):
+    return jax.jit(self._act_fn)
+
+  def plan(self, params, states, x0, keys):
+    """One plan step for the batch -> {'action' f32 [B, 6], 'subgoal' u8 [B, V, H, W, 3],
+    'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target'}.
+
+    oracle_subgoal simulates the oracle's primitive with the same compiled env step the loop uses
+    (one physics compile, not two); the other methods are one jitted call."""
+    if self.method != 'oracle_subgoal':
+      return self._act(params, states, x0, keys, None)
+    oracle_action = self._oracle_action(states)
+    sim = self.step(states, oracle_action)
+    out = self._act(params, states, x0, keys, sim.obs['rgb'])
+    return dict(out, target_pos=self.obj_pos(sim), oracle_action=oracle_action, has_target=True)
+
+  def _act_fn(self, params, states, x0, keys, subgoal):
+    env, m, method = self.env, self.models, self.method
+    obs = states.obs['rgb']
+    b = obs.shape[0]
+    target = jnp.zeros((b, env.num_pickable, 3), jnp.float32)
+    if method == 'abstract':
+      action = m.decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)))
+      return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
+    if subgoal is None:
+      if method == 'susie_subprompt':
+        obj = jax.vmap(env.obj_state)(states)
+        sub = jax.vmap(lambda sp, o, pr: env.task.subprompt(sp, o, pr, env.cfg.subprompt_len))(
+            states.spec, obj, states.progress)
+        prompt = episode_prompt(states, *pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
+      else:
+        prompt = episode_prompt(states)
+      gen = sample_subgoal(m, params['planner'], x0, obs, prompt, keys, self.settings,
+                           use_align=(method == 'cotdiff'))
+      subgoal = models_lib.to_uint8(gen)
+    action = m.decode(m.policy_apply(params['policy'], obs, subgoal))
+    return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
+
+
+def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None
+                     ) -> ClosedLoop:
+  if method not in METHODS:
+    raise ValueError(f'method must be one of {METHODS}, got {method!r}')
+  c, e = models.cfg, env.cfg
+  for f in ('height', 'width', 'prompt_len'):
+    if c[f] != e[f]:
+      raise ValueError(f'model config {f}={c[f]} differs from the env config {f}={e[f]}')
+  if tuple(c.views) != tuple(e.views):
+    raise ValueError(f'model views {tuple(c.views)} differ from the env views {tuple(e.views)}: the view '
+                     'restriction must apply to planner and policy alike')
+  return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings())
+
+
+def reach_error(pos_before, pos_after, target_pos, active):
+  """f32 [B]: xy distance (m) between where objects ended and where the subgoal shows them, averaged over
+  the objects the subgoal moves (all active objects when it moves none)."""
+  moved = active & (jnp.linalg.norm(target_pos - pos_before, axis=-1) > rollout.MOVED_DIST)
+  sel = jnp.where(moved.any(-1, keepdims=True), moved, active)
+  d = jnp.linalg.norm((pos_after - target_pos)[..., :2], axis=-1)
+  return jnp.sum(jnp.where(sel, d, 0.0), -1) / jnp.maximum(sel.sum(-1), 1)

@@ -1,0 +1,83 @@
+"""Evaluation config (experiments.evaluate): presets 'tiny' (CPU default, the quickstart's models) and
+'gpu' (the default planner trained by the gpu preset; evaluated on CPU or GPU).
+
+Checkpoints: ckpt.planner / ckpt.policy / ckpt.abstract are stage checkpoint dirs ('auto' =
+<workdir>/diffusion/ckpt, <workdir>/policy/ckpt, <workdir>/abstract/ckpt when they exist; '' = none,
+i.e. freshly initialised weights, flagged as such in every output). With a planner checkpoint, the model
+config comes from its metadata and `model` here is ignored.
+"""
+from __future__ import annotations
+
+import os
+
+import ml_collections
+
+from envs.tabletop import config as envcfg
+from experiments.configs import model as model_configs
+
+PRESETS = ('tiny', 'gpu')
+
+
+def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
+  if preset not in PRESETS:
+    raise ValueError(f'eval preset must be one of {PRESETS}, got {preset!r}')
+  c = ml_collections.ConfigDict()
+  c.preset = preset
+  c.workdir = os.path.join('runs', preset)
+  c.model = model_configs.model_config(preset)
+  c.env = envcfg.env_config('rearrange', 'L1')
+  c.env.height, c.env.width = c.model.height, c.model.width
+  c.method = 'cotdiff'
+  c.tasks = ('rearrange',)
+  c.level = 'L1'
+  c.episodes = 100
+  c.seeds = (0, 1, 2)
+  c.batch = 16
+  c.views = ''                  # '' = the model's views; 'top' / 'front' / 'top,front'
+  c.ckpt = ml_collections.ConfigDict(dict(planner='auto', policy='auto', abstract='auto', which='ema'))
+  c.planner = ml_collections.ConfigDict(dict(
+      steps=10 if preset == 'gpu' else 0,   # DDIM steps (0 = the model config's sample_steps)
+      eta=-1.0,                             # < 0 = the model config's
+      weights=(),                           # () = the model config's guidance weights
+  ))
+  c.records_dir = ''            # '' = no per-episode records
+  c.record_images = True
+  c.metric_nets = ''            # experiments.train_metric_nets dir: the probe gives generated subgoals' reach error
+  c.init_seed = 0               # seed of fresh weights when a checkpoint is missing
+  return c
+
+
+def make_eval_env(c, task: str, level: str):
+  """The env of (task, level) with the eval config's image size and views (which match the model's)."""
+  from envs.tabletop import env as envlib
+  e = envcfg.env_config(task, level)
+  for k in ('height', 'width', 'prompt_len', 'subprompt_len', 'placement_tries'):
+    e[k] = c.env[k]
+  e.views = tuple(c.model.views)
+  e.physics = ml_collections.ConfigDict(c.env.physics.to_dict())
+  return envlib.make_env(task, level, e)
+
+
+def validate(c) -> None:
+  from cotdiff_jax import planner as planner_lib
+
+  def bad(field, value, allowed):
+    raise ValueError(f'eval config: {field}={value!r} is invalid; allowed: {allowed}')
+  if c.method not in planner_lib.METHODS:
+    bad('method', c.method, planner_lib.METHODS)
+  if not c.tasks or any(t not in envcfg.TASKS for t in c.tasks):
+    bad('tasks', tuple(c.tasks), envcfg.TASKS)
+  from envs.tabletop import assets
+  if c.level not in assets.LEVELS:
+    bad('level', c.level, assets.LEVELS)
+  if c.episodes < 1:
+    bad('episodes', c.episodes, '>= 1')
+  if not c.seeds:
+    bad('seeds', tuple(c.seeds), 'at least one evaluation seed')
+  if not 1 <= c.batch <= 4096:
+    bad('batch', c.batch, '[1, 4096]')
+  if c.ckpt.which not in ('ema', 'params'):
+    bad('ckpt.which', c.ckpt.which, "'ema' or 'params'")
+  if c.planner.steps < 0:
+    bad('planner.steps', c.planner.steps, '>= 0 (0 = the model config)')
+  model_configs.validate_model_config(c.model)

@@ -1,0 +1,107 @@
+"""Closed-loop evaluation on the benchmark's eval split: success per task / family, Wilson intervals,
+clipped actions, subgoal reach error, planner latency, per-episode records.
+
+  python -m experiments.evaluate --task rearrange --episodes 100 --seeds 0,1,2 --json results/eval.json
+  python -m experiments.evaluate --task all --method oracle_subgoal --level L2 --records runs/records
+  python -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu
+  python -m experiments.evaluate --sweep 'steps=5,10,20;weights=1:1,1:2,2:4' --task rearrange --episodes 16
+
+--task: a task, a comma list, a family ('reasoning', 'constraints', 'family:rearrange') or 'all'. --ckpt_dir: a training workdir holding
+diffusion/ckpt, policy/ckpt and abstract/ckpt (each optional; missing ones are freshly initialised
+and flagged 'fresh' in the output). Runs on CPU by default and on a GPU when JAX sees one.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from absl import app, flags
+
+from cotdiff_jax import eval as evallib
+from experiments import cli
+
+_CONFIG = cli.define_config('eval')
+_TASK = flags.DEFINE_string('task', None, "task, comma list, family (e.g. family:rearrange, reasoning) or 'all'")
+_LEVEL = flags.DEFINE_string('level', None, 'L1, L2, L3-object or L3-combo')
+_EPISODES = flags.DEFINE_integer('episodes', None, 'episodes per task and seed')
+_SEEDS = flags.DEFINE_string('seeds', None, 'comma list of evaluation seeds')
+_METHOD = flags.DEFINE_string('method', None, 'cotdiff | abstract | susie | susie_subprompt | oracle_subgoal')
+_VIEWS = flags.DEFINE_string('views', None, "'top', 'front' or 'top,front' (planner and policy alike)")
+_BATCH = flags.DEFINE_integer('batch', None, 'episodes per vmapped batch')
+_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir with <stage>/ckpt subdirs')
+_STEPS = flags.DEFINE_integer('ddim_steps', None, 'DDIM steps per subgoal (0 = model config)')
+_JSON = flags.DEFINE_string('json', None, 'write the results here')
+_RECORDS = flags.DEFINE_string('records', None, 'write per-episode records (npz + json) here')
+_SWEEP = flags.DEFINE_string('sweep', None, "e.g. 'steps=5,10,20;weights=1:1,1:2' (cost and success)")
+_METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (position probe for reach error)')
+_NO_PROGRESS = flags.DEFINE_bool('no_progress', False, 'no progress bar')
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  cli.apply_plain_flags(c, {_LEVEL.value: 'level', _EPISODES.value: 'episodes', _METHOD.value: 'method',
+                            _VIEWS.value: 'views', _BATCH.value: 'batch', _STEPS.value: 'planner.steps',
+                            _CKPT.value: 'workdir', _METRIC_NETS.value: 'metric_nets'})
+  if _TASK.value:
+    c.tasks = evallib.parse_tasks(_TASK.value)
+  if _SEEDS.value:
+    c.seeds = tuple(int(s) for s in _SEEDS.value.split(','))
+  if _CKPT.value:
+    for w in ('planner', 'policy', 'abstract'):
+      c.ckpt[w] = 'auto'
+  from experiments.configs import eval as eval_configs
+  eval_configs.validate(c)
+  import jax
+  from cotdiff_jax import planner as planner_lib
+  needed = planner_lib.NEEDS[c.method]
+  models, params, prov = evallib.load_everything(c, needed)
+  fresh = [w for w in needed if prov[w]['source'] == 'fresh']
+  if any(w in fresh for w in needed):
+    print(f'WARNING: {c.method} uses freshly initialised {[w for w in needed if w in fresh]} weights '
+          '(no checkpoint found): the numbers measure the machinery, not a trained model.', file=sys.stderr)
+  from cotdiff_jax.eval import tables
+  base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
+          'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval', 'tasks': list(c.tasks),
+          'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,
+          'views': list(models.cfg.views), 'models': {w: prov[w] for w in needed},
+          'train_seeds': {w: {'seed': prov[w].get('train_seed'), 'data_seed': (prov[w].get('data') or {}).get('seed')}
+                          if prov[w]['source'] != 'fresh' else 'n/a (fresh weights)' for w in needed},
+          'reach_error_note': ('object positions after the step vs. the simulated subgoal (m)'
+                               if c.method == 'oracle_subgoal' else
+                               f'object positions after the step vs. those the probe reads in the subgoal '
+                               f'(m); probe {c.metric_nets}' if c.metric_nets and c.method in planner_lib.GENERATIVE
+                               else 'n/a' if c.method == 'abstract' else
+                               'n/a: pass --metric_nets (experiments.train_metric_nets output) for the probe')}
+  if _SWEEP.value:
+    rows = []
+    for steps, weights in evallib.parse_sweep(_SWEEP.value):
+      s = evallib.settings_from_config(c, steps, weights)
+      t0 = time.time()
+      r = evallib.evaluate(c, models, params, c.tasks, s, progress=not _NO_PROGRESS.value)
+      row = {'planner': evallib.settings_dict(s.resolve(models.cfg)), 'plan_step_seconds': r['plan_step_seconds'],
+             'episodes_per_second': r['episodes_per_second'],
+             'success': r['summary']['families']['overall']['mean'], 'wall_seconds': time.time() - t0}
+      rows.append(row)
+      f3 = lambda x: 'n/a' if x is None else f'{x:.3f}'
+      print(f"steps={row['planner']['steps']:3d} weights={row['planner']['weights']}: "
+            f"{f3(row['plan_step_seconds'])} s/plan step (batch {c.batch}), "
+            f"{f3(row['episodes_per_second'])} episodes/s, success {100 * row['success']:.1f}%", flush=True)
+    out = dict(base, sweep=rows)
+  else:
+    s = evallib.settings_from_config(c)
+    r = evallib.evaluate(c, models, params, c.tasks, s, records_dir=_RECORDS.value or c.records_dir,
+                 progress=not _NO_PROGRESS.value)
+    out = dict(base, planner=evallib.settings_dict(s.resolve(models.cfg)), **r)
+    print(tables.markdown({c.method: r['summary']}))
+    print(f"failures: {r['failures']}")
+    print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "
+          f"{r['episodes_per_second']} episodes/s on {base['device']}")
+  if _JSON.value:
+    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
+    print(f'wrote {_JSON.value}')
+
+
+if __name__ == '__main__':
+  app.run(main)

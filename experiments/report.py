@@ -1,0 +1,386 @@
+"""docs/results.md and its figures from saved evaluations.
+
+  python -m experiments.report --evals runs/eval --records runs/eval/records [--metric_nets runs/metric_nets]
+      [--out docs/results.md] [--fig_dir docs/img/results]
+
+--evals: a directory of experiments.evaluate --json files (or a comma list of files); --records: the
+per-episode records (docs/evaluation.md). With --metric_nets (the frozen, validated nets of
+experiments.train_metric_nets) the report adds FID / KID of generated subgoals against the oracle's
+keyframes, the state-grounded score and the per-step instruction-following curve (Fig. 5); each of
+those tables names the feature net / model and records its sha256. Ground truth for a method's
+episodes = the oracle_subgoal records of the same task, level and eval seed (same episodes).
+
+Figures are drawn with numpy and written with envs.tabletop.render.write_png (no plotting library).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+import warnings
+
+import numpy as np
+
+# The paper's Table 1 (L1 success, %), quoted only as the paper's numbers.
+PAPER_TABLE1 = {
+    'CoTDiffusion (paper)': {'rearrange': 59.0, 'reasoning': 51.7, 'constraints': 83.1, 'overall': 64.6},
+    'VIMA (paper)': {'rearrange': 43.1, 'reasoning': 38.2, 'constraints': 67.2, 'overall': 49.5},
+}
+FAMILY_COLS = ('rearrange', 'reasoning', 'constraints', 'overall')
+LEVELS = ('L1', 'L2', 'L3-object', 'L3-combo')
+PALETTE = np.array([(40, 80, 200), (200, 40, 40), (40, 160, 60), (240, 130, 30), (130, 50, 170),
+                    (40, 190, 200), (120, 75, 35), (30, 30, 30)], np.uint8)
+
+
+# ---------------------------------------------------------------------------------------- loading
+
+def load_evals(spec: str) -> list[dict]:
+  files = sorted(glob.glob(os.path.join(spec, '*.json'))) if os.path.isdir(spec) else spec.split(',')
+  out = []
+  for f in files:
+    with open(f) as fh:
+      doc = json.load(fh)
+    if 'summary' in doc and 'method' in doc:       # skip sweeps and other JSON
+      doc['_file'] = f
+      out.append(doc)
+  return out
+
+
+def load_record_set(directory: str) -> dict:
+  """{(method, task, level, seed): (arrays, doc)} of every record in directory."""
+  from cotdiff_jax.eval import records
+  out = {}
+  for js in sorted(glob.glob(os.path.join(directory, '*.json'))):
+    name = os.path.basename(js)[:-5]
+    if not os.path.isfile(os.path.join(directory, name + '.npz')):
+      continue
+    arrays, doc = records.load_records(directory, name)
+    m = doc['meta']
+    out[(m['method'], m['task'], m['level'], int(m['seed']))] = (arrays, doc)
+  return out
+
+
+# ----------------------------------------------------------------------------------------- tables
+
+def _pct(b: dict | None) -> str:
+  if not b:
+    return 'n/a'
+  std = b.get('std')
+  s = f"{100 * b['mean']:.1f}"
+  if std is not None and np.isfinite(std):
+    s += f' ± {100 * std:.1f}'
+  return s
+
+
+def success_table(evals: list[dict], level: str) -> str:
+  rows = [e for e in evals if e.get('level') == level]
+  if not rows:
+    return ''
+  head = ('| method | views | ' + ' | '.join(FAMILY_COLS) + ' | Wilson 95% (overall) | episodes | seeds '
+          '| params | train steps | clipped | reach err (m) |')
+  lines = [head, '|' + '---|' * (head.count('|') - 1)]
+  for e in sorted(rows, key=lambda e: e['method']):
+    fam = e['summary']['families']
+    ov = fam.get('overall', {})
+    models = e.get('models', {})
+    # evaluate.py's provenance: per tree 'params', 'step', 'source' ('fresh' = untrained weights)
+    params = sum(int(m.get('params', 0) or 0) for m in models.values())
+    steps = ', '.join(f"{w}: {m.get('step', 'fresh' if m.get('source') == 'fresh' else '?')}"
+                      for w, m in models.items()) or 'n/a'
+    reach = ov.get('reach_error')
+    lines.append(
+        f"| {e['method']} | {','.join(e.get('views', []))} | "
+        + ' | '.join(_pct(fam.get(f)) for f in FAMILY_COLS)
+        + f" | [{100 * ov.get('wilson_low', 0):.1f}, {100 * ov.get('wilson_high', 1):.1f}]"
+        f" | {ov.get('episodes', '?')} | {','.join(map(str, e.get('eval_seeds', [])))}"
+        f" | {params or 'n/a'} | {steps} | {_fmt_float(ov.get('clipped_fraction'))}"
+        f" | {_fmt_float(reach)} |")
+  if level == 'L1':
+    for name, vals in PAPER_TABLE1.items():
+      lines.append(f'| {name} | - | ' + ' | '.join(f'{vals[f]:.1f}' for f in FAMILY_COLS)
+                   + ' | - | - | - | - | - | - | - |')
+  return '\n'.join(lines)
+
+
+def _fmt_float(x, digits=3) -> str:
+  return 'n/a' if x is None or (isinstance(x, float) and not np.isfinite(x)) else f'{x:.{digits}f}'
+
+
+# ------------------------------------------------------------------------------ metric-net sections
+
+def _gt_for(recs: dict, method: str, task: str, level: str, seed: int):
+  gt = recs.get(('oracle_subgoal', task, level, seed))
+  if gt is None:
+    return None
+  arrays, _ = recs[(method, task, level, seed)]
+  if not np.array_equal(gt[0]['episode_index'], arrays['episode_index']):
+    return None
+  return gt[0]
+
+
+def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
+  """Per (method, family): FID / KID of subgoals against the oracle's, the state-grounded score;
+  and per method the per-step normalized instruction-following curve."""
+  from cotdiff_jax.metrics import fid as fidlib, instruction as instrlib, probe as probelib
+  from envs.tabletop import config as envcfg
+  gen, ref, ground, curves = {}, {}, {}, {}
+  for (method, task, level, seed), (a, _) in recs.items():
+    if method in ('oracle_subgoal', 'abstract') or 'subgoals' not in a:
+      continue
+    gt = _gt_for(recs, method, task, level, seed)
+    if gt is None:
+      continue
+    fam = envcfg.FAMILY_OF_TASK[task]
+    v = a['valid'].astype(bool)
+    key = (method, fam)
+    gen.setdefault(key, []).append(a['subgoals'][v])
+    ref.setdefault(key, []).append(gt['subgoals'][gt['valid'].astype(bool)])
+    # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
+    both = v & gt['valid'].astype(bool)
+    e_idx, t_idx = np.nonzero(both)
+    if e_idx.size:
+      kp = gt['obj_pos'].shape[2]
+      res = probelib.state_grounded_score(nets['decode_fn'], a['subgoals'][e_idx, t_idx],
+                                          a['shape'][e_idx], a['texture'][e_idx],
+                                          gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
+      ground.setdefault(key, []).append(res['matched'])
+    ok = gt['success'].astype(bool)
+    if ok.any():
+      last = gt['steps'][ok].astype(int)
+      final = gt['observations'][ok][np.arange(ok.sum()), last]
+      prompt = {k: a[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
+      prompt['valid'] = v[ok]
+      r = instrlib.normalized_scores(nets['score_fn'], a['subgoals'][ok], final, prompt)
+      curves.setdefault(method, []).append(r['ratio'])
+  rows = []
+  for key in sorted(gen):
+    g, r = np.concatenate(gen[key]), np.concatenate(ref[key])
+    if min(len(g), len(r)) < 4:
+      continue
+    fg, fr = nets['feature_fn'](g), nets['feature_fn'](r)
+    with warnings.catch_warnings():
+      warnings.simplefilter('ignore')
+      fid, n1, n2 = fidlib.fid_from_features(fg, fr)
+    kid, kid_std, size = fidlib.kid_from_features(fg, fr, num_subsets=50, subset_size=min(len(g), len(r), 1000))
+    m = np.concatenate(ground[key]) if key in ground else np.zeros(0, bool)
+    rows.append(dict(method=key[0], family=key[1], fid=fid, n_gen=n1, n_ref=n2, kid=kid, kid_std=kid_std,
+                     kid_subset=size, grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
+  mean_curves = {}
+  for method, parts in curves.items():
+    width = max(p.shape[1] for p in parts)
+    stack = np.concatenate([np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=np.nan) for p in parts])
+    with warnings.catch_warnings():
+      warnings.simplefilter('ignore')
+      mean_curves[method] = dict(mean=np.nanmean(stack, 0), count=np.isfinite(stack).sum(0))
+  return rows, mean_curves
+
+
+def fidelity_table(rows: list[dict], nets: dict) -> str:
+  if not rows:
+    return '_No generated subgoals with matching oracle_subgoal records: nothing to compare._'
+  lines = ['| method | family | FID | KID (± std) | n generated / n reference | state-grounded score (n) |',
+           '|---|---|---|---|---|---|']
+  for r in rows:
+    lines.append(f"| {r['method']} | {r['family']} | {r['fid']:.3f} | {r['kid']:.4f} ± {r['kid_std']:.4f} "
+                 f"| {r['n_gen']} / {r['n_ref']} | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
+  return '\n'.join(lines)
+
+
+def checksum_lines(nets: dict) -> str:
+  return '\n'.join(f"- {name}: {nets['names'][name]}, sha256 `{nets['checksums'][name][:16]}`, validation "
+                   f"passed" for name in ('features', 'probe', 'contrastive'))
+
+
+# ----------------------------------------------------------------------------------------- figures
+
+def _canvas(h, w):
+  return np.full((h, w, 3), 255, np.uint8)
+
+
+def _axes(img, x0, y0, x1, y1, ticks=5):
+  img[y1, x0:x1 + 1] = 0
+  img[y0:y1 + 1, x0] = 0
+  for i in range(ticks + 1):      # grid lines at 0, 20, ..., 100 %
+    y = y1 - round(i * (y1 - y0) / ticks)
+    img[y, x0:x1 + 1:4] = 170
+    img[y, x0 - 4:x0] = 0
+
+
+def bar_figure(groups: list[str], series: list[str], values: np.ndarray, h=240, bar=14) -> np.ndarray:
+  """values [len(groups), len(series)] in [0, 1] (NaN = missing). Series coloured by PALETTE order."""
+  ng, ns = values.shape
+  gap = bar * 2
+  w = 40 + ng * (ns * bar + gap) + 20
+  img = _canvas(h, w)
+  x0, y0, y1 = 30, 10, h - 20
+  _axes(img, x0, y0, w - 10, y1)
+  for g in range(ng):
+    for s in range(ns):
+      v = values[g, s]
+      if not np.isfinite(v):
+        continue
+      left = x0 + gap // 2 + g * (ns * bar + gap) + s * bar
+      top = y1 - int(round(np.clip(v, 0, 1) * (y1 - y0)))
+      img[top:y1, left + 1:left + bar - 1] = PALETTE[s % len(PALETTE)]
+  return img
+
+
+def line_figure(curves: list[np.ndarray], h=200, step_px=60, ymax=1.2) -> np.ndarray:
+  """Each curve [T] (NaN = missing) over generation steps 1..T, y in [0, ymax]."""
+  t = max((len(c) for c in curves), default=1)
+  w = 50 + step_px * max(t - 1, 1) + 30
+  img = _canvas(h, w)
+  x0, y0, y1 = 40, 10, h - 20
+  _axes(img, x0, y0, w - 10, y1)
+  yline = y1 - int(round(1.0 / ymax * (y1 - y0)))
+  img[yline, x0:w - 10:2] = (120, 120, 120)        # the ground-truth goal's level (ratio 1)
+  for k, c in enumerate(curves):
+    col = PALETTE[k % len(PALETTE)]
+    pts = [(x0 + 10 + i * step_px, y1 - int(round(np.clip(v / ymax, 0, 1) * (y1 - y0))))
+           for i, v in enumerate(c) if np.isfinite(v)]
+    for (xa, ya), (xb, yb) in zip(pts, pts[1:]):
+      n = max(abs(xb - xa), abs(yb - ya), 1)
+      for s in np.linspace(0, 1, n + 1):
+        x, y = int(round(xa + s * (xb - xa))), int(round(ya + s * (yb - ya)))
+        img[max(y - 1, 0):y + 2, x:x + 1] = col
+    for x, y in pts:
+      img[max(y - 3, 0):y + 4, max(x - 3, 0):x + 4] = col
+  return img
+
+
+def chain_figure(rows: list[np.ndarray], pad=2) -> np.ndarray:
+  """rows: each [T, H, W, 3] (frames left to right); rows stacked, white gaps."""
+  t = max(r.shape[0] for r in rows)
+  h, w = rows[0].shape[1:3]
+  img = _canvas(len(rows) * (h + pad) + pad, t * (w + pad) + pad)
+  for i, r in enumerate(rows):
+    for j in range(r.shape[0]):
+      img[pad + i * (h + pad): pad + i * (h + pad) + h, pad + j * (w + pad): pad + j * (w + pad) + w] = r[j]
+  return img
+
+
+def chain_rows(recs: dict, method: str, episodes: int = 2, view: int = 0) -> tuple[list[np.ndarray], list[str], str]:
+  """Fig. 4 rows for the first generative record with images: generated subgoals, what the robot
+  reached, and the oracle's keyframes when the oracle_subgoal record of the same episodes exists."""
+  for (m, task, level, seed), (a, doc) in sorted(recs.items()):
+    if m != method or 'subgoals' not in a or not a['subgoals'].any():
+      continue
+    gt = _gt_for(recs, m, task, level, seed)
+    rows, labels = [], []
+    for e in range(min(episodes, a['subgoals'].shape[0])):
+      n = max(int(a['steps'][e]), 1)
+      x0 = a['observations'][e, :1, view]
+      rows.append(np.concatenate([x0, a['subgoals'][e, :n, view]]))
+      labels.append(f'episode {int(a["episode_index"][e])}: x_0 then {method} subgoals')
+      rows.append(a['observations'][e, : n + 1, view])
+      labels.append(f'episode {int(a["episode_index"][e])}: observations x_0..x_{n} (what the policy reached)')
+      if gt is not None:
+        ng = max(int(gt['steps'][e]), 1)
+        rows.append(np.concatenate([gt['observations'][e, :1, view], gt['subgoals'][e, :ng, view]]))
+        labels.append(f'episode {int(a["episode_index"][e])}: x_0 then the oracle\'s keyframes (ground truth)')
+    return rows, labels, f'{task} {level} eval seed {seed}'
+  return [], [], ''
+
+
+# ----------------------------------------------------------------------------------------- report
+
+def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str, out_md: str) -> str:
+  from envs.tabletop import render
+  os.makedirs(fig_dir, exist_ok=True)
+  rel = lambda p: os.path.relpath(p, os.path.dirname(os.path.abspath(out_md)))
+  md = ['# Results', '',
+        'Generated by `python -m experiments.report`; every number below comes from the saved evaluation '
+        'JSON and per-episode records listed at the end. Rows marked "(paper)" are the CoTDiffusion '
+        "paper's Table 1 (L1 success, %), quoted for comparison, not reproduced here.", '']
+  for level in LEVELS:
+    t = success_table(evals, level)
+    if t:
+      md += [f'## Success rate (%) at {level}', '',
+             'Mean ± sample std over eval seeds; Wilson 95% interval of the pooled episodes; clipped = '
+             'fraction of actions the env clipped; reach err = distance between where objects ended and '
+             'where the subgoal shows them.', '', t, '']
+  # Fig. 6: generalization bars (overall success per level, one colour per method).
+  methods = sorted({e['method'] for e in evals})
+  vals = np.full((len(LEVELS), len(methods)), np.nan)
+  for e in evals:
+    if e.get('level') in LEVELS:
+      vals[LEVELS.index(e['level']), methods.index(e['method'])] = e['summary']['families']['overall']['mean']
+  if np.isfinite(vals).any():
+    p = os.path.join(fig_dir, 'fig6_generalization.png')
+    render.write_png(p, bar_figure(list(LEVELS), methods, vals))
+    legend = ', '.join(f'{m}: RGB{tuple(int(c) for c in PALETTE[i % len(PALETTE)])}' for i, m in enumerate(methods))
+    md += ['## Generalization (Fig. 6)', '', f'![generalization]({rel(p)})', '',
+           f'Overall success (0-100 %, grid every 20 %) per level, left to right {", ".join(LEVELS)}; bars: {legend}.', '']
+  # Fig. 4: subgoal chains beside ground truth.
+  gen_methods = [m for m in methods if m not in ('abstract', 'oracle_subgoal')] or ['cotdiff']
+  for m in gen_methods[:1]:
+    rows, labels, where = chain_rows(recs, m)
+    if rows:
+      p = os.path.join(fig_dir, f'fig4_chains_{m}.png')
+      render.write_png(p, chain_figure(rows))
+      md += ['## Subgoal chains (Fig. 4)', '', f'![chains]({rel(p)})', '', f'{where}, top view. Rows, top to bottom:', '']
+      md += [f'{i + 1}. {lab}' for i, lab in enumerate(labels)] + ['']
+  if nets is not None:
+    rows, curves = image_metrics(recs, nets)
+    md += ['## Image fidelity (Table 3) and state-grounded score', '',
+           f"FID and KID of generated subgoals against the oracle's keyframes of the same episodes "
+           f"(closed loop: each subgoal from the current observation), features: **{nets['names']['features']}**. "
+           'FID depends on the sample counts (reported); compare only at equal n; prefer KID for small sets. '
+           f"State-grounded score: fraction of subgoals whose every object the {nets['names']['probe']} reads "
+           'within 0.05 m of where the oracle has it after the same step.', '', fidelity_table(rows, nets), '',
+           'Metric nets (frozen):', '', checksum_lines(nets), '']
+    if curves:
+      p = os.path.join(fig_dir, 'fig5_instruction_following.png')
+      names = sorted(curves)
+      render.write_png(p, line_figure([curves[n]['mean'] for n in names]))
+      legend = ', '.join(f'{n}: RGB{tuple(int(c) for c in PALETTE[i % len(PALETTE)])}' for i, n in enumerate(names))
+      md += ['## Instruction following per generation step (Fig. 5)', '', f'![instruction following]({rel(p)})', '',
+             f"score(subgoal t, prompt) / score(ground-truth final goal image, prompt) with the "
+             f"**{nets['names']['contrastive']}**; grey dashes = 1 (the goal's own score); y from 0 to 1.2. {legend}.", '',
+             '| method | ' + ' | '.join(f'step {i + 1}' for i in range(max(len(c['mean']) for c in curves.values()))) + ' |',
+             '|---|' + '---|' * max(len(c['mean']) for c in curves.values())]
+      for n in names:
+        c = curves[n]
+        md.append(f'| {n} | ' + ' | '.join(f'{v:.3f} (n={k})' if np.isfinite(v) else 'n/a'
+                                          for v, k in zip(c['mean'], c['count'])) + ' |')
+      md.append('')
+  else:
+    md += ['_Image fidelity, state-grounded score and instruction following need --metric_nets '
+           '(python -m experiments.train_metric_nets)._', '']
+  md += ['## Sources', ''] + [f"- `{e['_file']}`: {e['method']} {e.get('level')} tasks {','.join(e.get('tasks', []))}, "
+                              f"command `{e.get('command', '?')}`, commit {e.get('git_commit', '?')}" for e in evals]
+  text = '\n'.join(md) + '\n'
+  os.makedirs(os.path.dirname(os.path.abspath(out_md)), exist_ok=True)
+  with open(out_md, 'w') as f:
+    f.write(text)
+  return text
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument('--evals', default=os.path.join('runs', 'eval'))
+  ap.add_argument('--records', default=None, help='records dir (default: <evals>/records)')
+  ap.add_argument('--metric_nets', default=None)
+  ap.add_argument('--out', default=os.path.join('docs', 'results.md'))
+  ap.add_argument('--fig_dir', default=os.path.join('docs', 'img', 'results'))
+  args = ap.parse_args(argv)
+  evals = load_evals(args.evals)
+  rec_dir = args.records or (os.path.join(args.evals, 'records') if os.path.isdir(args.evals) else '')
+  recs = load_record_set(rec_dir) if rec_dir and os.path.isdir(rec_dir) else {}
+  if not evals and not recs:
+    print(f'no evaluation JSON in {args.evals!r} and no records: run experiments.evaluate --json first',
+          file=sys.stderr)
+    return 1
+  nets = None
+  if args.metric_nets:
+    from cotdiff_jax.metrics import validate as val
+    nets = val.load_metric_nets(args.metric_nets)
+  build_report(evals, recs, nets, args.fig_dir, args.out)
+  print(f'wrote {args.out} and figures in {args.fig_dir}')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

@@ -1,0 +1,216 @@
+"""Train, validate and freeze the three benchmark-trained metric nets.
+
+  python -m experiments.train_metric_nets                      # tiny preset, CPU, a few minutes
+  python -m experiments.train_metric_nets --preset gpu --out runs/metric_nets
+  python -m experiments.train_metric_nets --data data/rearrange_L1_train_s0,data/same_shape_L1_train_s0
+
+Train-split oracle rollouts are generated on device (envs.rollout) unless --data names saved datasets;
+keyframes of successful episodes are split by episode into train / held-out; each net is trained, then
+validated on the held-out episodes (cotdiff_jax/metrics/validate.py) and frozen into --out as
+<name>.npz + <name>.json with the sha256 of its params. A net that fails validation is still written
+(for inspection) but marked passed=false, and load_frozen refuses it. Exit status 1 if any failed.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+PRESETS = {
+    'tiny': dict(tasks=('rearrange', 'same_shape'), episodes=96, rollout_batch=16, steps=400, batch=32,
+                 feat_steps=300, probe_steps=1000, clip_steps=200,
+                 lr=2e-3, feat_widths=(16, 32, 64, 64), feat_dim=64, probe_width=32,
+                 clip_widths=(16, 32, 64, 64), clip_dim=64, held_out=0.25),
+    'gpu': dict(tasks=('rearrange', 'rearrange_then_restore', 'same_texture', 'same_shape',
+                       'manipulate_old_neighbor', 'pick_in_order_then_restore', 'sweep_without_exceeding',
+                       'sweep_without_touching'),
+                episodes=512, rollout_batch=256, steps=6000, batch=128, lr=1e-3,
+                feat_widths=(32, 64, 128, 128), feat_dim=128, probe_width=64,
+                clip_widths=(32, 64, 128, 128), clip_dim=128, held_out=0.1),
+}
+DEFAULT_OUT = os.path.join('runs', 'metric_nets')
+
+
+def generate_table(tasks, episodes: int, batch: int, seed: int, height: int | None = None,
+                   width: int | None = None, views=None) -> tuple[dict, dict]:
+  """Oracle rollouts of the train split at L1 -> (keyframe table, env config of the first task)."""
+  import jax
+  from envs import rollout
+  from envs.tabletop import config as envcfg, env as envlib
+  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import instruction as instrlib
+  tables, pairs, env_cfg, offset = [], [], None, 0
+  for task in tasks:
+    cfg = envcfg.env_config(task, 'L1')
+    if height:
+      cfg.height = height
+    if width:
+      cfg.width = width
+    if views:
+      cfg.views = tuple(views)
+    env = envlib.make_env(task, 'L1', cfg)
+    run = rollout.make_rollout_fn(env)
+    b = min(batch, episodes)
+    b -= b % len(jax.devices()) or 0
+    t0 = time.time()
+    for start in range(0, episodes, b):
+      keys = rollout.episode_keys(task, 'L1', 'train', seed, start, b)
+      chain = jax.tree.map(np.asarray, run(keys))
+      tables.append(featlib.keyframe_table(chain, with_bank=False, episode_offset=offset))
+      pairs.append(instrlib.episode_pairs_from_chain(chain, episode_offset=offset))
+      offset += b
+    print(f'[data] {task}: {episodes} episodes in {time.time() - t0:.1f}s', flush=True)
+    env_cfg = env_cfg or envcfg.env_config_dict(env.cfg.to_config_dict()
+                                                if hasattr(env.cfg, 'to_config_dict') else env.cfg)
+  return featlib.concat_tables(tables, renumber=False), featlib.concat_tables(pairs, renumber=False), env_cfg
+
+
+def load_table(dirs) -> tuple[dict, dict]:
+  from envs import dataset
+  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import instruction as instrlib
+  tables, pairs, env_cfg, offset = [], [], None, 0
+  for d in dirs:
+    meta, arrays = dataset.load(d)
+    tables.append(featlib.keyframe_table(arrays, with_bank=False, episode_offset=offset))
+    pairs.append(instrlib.episode_pairs_from_chain(arrays, episode_offset=offset))
+    offset += int(arrays['success'].shape[0])
+    env_cfg = env_cfg or meta['env_config']
+  return featlib.concat_tables(tables, renumber=False), featlib.concat_tables(pairs, renumber=False), env_cfg
+
+
+def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str, seed: int = 0,
+                          log_every: int = 100, pairs: dict | None = None) -> dict:
+  """The whole job on an in-memory keyframe table (and per-episode prompt pairs, by default taken
+  from the table's own bank columns); returns the summary written to index.json."""
+  import jax
+  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import instruction as instrlib
+  from cotdiff_jax.metrics import probe as probelib
+  from cotdiff_jax.metrics import validate as val
+  from envs.tabletop import prompts
+
+  views = list(env_cfg.get('views', ['top', 'front']))
+  if 'top' not in views:
+    raise ValueError(f"the probe reads the top view; env views are {views}")
+  top_index = views.index('top')
+  train, held = featlib.split_by_episode(table, preset['held_out'], seed)
+  print(f'[data] keyframes train {len(train["episode"])} / held-out {len(held["episode"])} '
+        f'({len(np.unique(held["episode"]))} held-out episodes)', flush=True)
+  key = jax.random.PRNGKey(seed)
+  k_feat, k_probe, k_clip = jax.random.split(key, 3)
+  steps, bs, lr = preset['steps'], preset['batch'], preset['lr']
+  steps_of = lambda net: preset.get(f'{net}_steps', steps)
+  common = dict(env_config=env_cfg, env_config_hash=_env_hash(env_cfg), seed=seed,
+                train_keyframes=int(len(train['episode'])), held_out_keyframes=int(len(held['episode'])),
+                steps={n: steps_of(n) for n in ('feat', 'probe', 'clip')}, batch=bs)
+  summary = {'out': out_dir, 'nets': {}}
+
+  clock = time.time()
+  # Feature net.
+  feat_cfg = dict(widths=list(preset['feat_widths']), feature_dim=preset['feat_dim'])
+  h, w = train['images'].shape[2:4]
+  featlib.check_resolution(len(views), h, w, len(feat_cfg['widths']))
+  fnet = featlib.FeatureNet(tuple(feat_cfg['widths']), feat_cfg['feature_dim'])
+  fparams = fnet.init(k_feat, train['images'][:2])['params']
+  fparams, fhist = val.fit(lambda p, b: featlib.feature_loss(fnet, p, b), fparams,
+                           val.feature_rows(train), steps_of('feat'), bs, lr, seed, log_every, 'features')
+  fval = val.validate_features(featlib.make_feature_fn(fnet, fparams), held['images'], seed)
+  summary['nets']['features'] = _freeze(out_dir, 'features', fparams, feat_cfg, fval, fhist, common,
+                                        featlib.FEATURE_NAME, clock)
+
+  clock = time.time()
+  # Position probe.
+  probe_cfg = dict(width=preset['probe_width'], top_index=top_index, tol_m=probelib.DEFAULT_TOL)
+  pnet = probelib.PositionProbe(probe_cfg['width'])
+  q = featlib.MAX_PICKABLE
+  pparams = pnet.init(k_probe, train['images'][:2, top_index], train['shape'][:2, :q],
+                      train['texture'][:2, :q])['params']
+  pparams, phist = val.fit(lambda p, b: probelib.probe_loss(pnet, p, b, top_index), pparams,
+                           val.probe_rows(train), steps_of('probe'), bs, lr, seed, log_every, 'probe')
+  pval = val.validate_probe(probelib.make_decode_fn(pnet, pparams, top_index), held, top_index=top_index)
+  summary['nets']['probe'] = _freeze(out_dir, 'probe', pparams, probe_cfg, pval, phist, common,
+                                     probelib.PROBE_NAME, clock)
+
+  clock = time.time()
+  # Prompt-image contrastive model (one row per episode).
+  clip_cfg = dict(vocab_size=prompts.vocab_size(), widths=list(preset['clip_widths']), dim=preset['clip_dim'],
+                  max_images=preset.get('max_images', 6))
+  cnet = instrlib.PromptImageModel(clip_cfg['vocab_size'], tuple(clip_cfg['widths']), clip_cfg['dim'],
+                                   clip_cfg['max_images'])
+  pairs = pairs if pairs is not None else instrlib.episode_pairs(table)
+  is_held = np.isin(pairs['episode'], np.unique(held['episode']))
+  tr_pairs = {k: v[~is_held] for k, v in pairs.items() if k != 'episode'}
+  ho_pairs = {k: v[is_held] for k, v in pairs.items() if k != 'episode'}
+  init_b = {k: v[:2] for k, v in tr_pairs.items()}
+  cparams = cnet.init(k_clip, init_b['final'], init_b['prompt_tokens'], init_b['prompt_img_ref'],
+                      init_b['prompt_mask'], init_b['bank_images'], init_b['bank_mask'])['params']
+  cbs = min(bs, len(tr_pairs['final']))
+  cparams, chist = val.fit(lambda p, b: instrlib.contrastive_loss(cnet, p, b), cparams, tr_pairs,
+                           steps_of('clip'), cbs, lr, seed, log_every, 'contrastive')
+  cval = val.validate_contrastive(instrlib.make_embed_fns(cnet, cparams), ho_pairs)
+  summary['nets']['contrastive'] = _freeze(out_dir, 'contrastive', cparams, clip_cfg, cval, chist, common,
+                                           instrlib.CONTRASTIVE_NAME, clock)
+  summary['passed'] = all(n['validation']['passed'] for n in summary['nets'].values())
+  with open(os.path.join(out_dir, 'index.json'), 'w') as f:
+    json.dump(summary, f, indent=1, default=val._json_default)
+  return summary
+
+
+def _freeze(out_dir, name, params, cfg, validation, history, common, label, started=None):
+  from cotdiff_jax.metrics import validate as val
+  meta = dict(label=label, config=cfg, validation=validation, history=history[-3:], **common)
+  if started is not None:
+    meta['seconds'] = round(time.time() - started, 1)
+  checksum = val.save_frozen(out_dir, name, params, meta)
+  flag = 'PASSED' if validation['passed'] else 'FAILED'
+  shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in validation.items()}
+  print(f'[{name}] validation {flag} ({meta.get("seconds", "?")}s): {shown}  sha256 {checksum[:16]}',
+        flush=True)
+  return dict(sha256=checksum, label=label, validation=validation)
+
+
+def _env_hash(env_cfg: dict) -> str:
+  import hashlib
+  return hashlib.sha256(json.dumps(env_cfg, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def main(argv=None) -> int:
+  import argparse
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument('--preset', default='tiny', choices=sorted(PRESETS))
+  ap.add_argument('--tasks', default=None, help='comma-separated tasks (default: the preset\'s)')
+  ap.add_argument('--episodes', type=int, default=None, help='train-split episodes per task')
+  ap.add_argument('--steps', type=int, default=None, help='optimizer steps per net')
+  ap.add_argument('--data', default=None, help='comma-separated saved dataset dirs instead of rollouts')
+  ap.add_argument('--height', type=int, default=None)
+  ap.add_argument('--width', type=int, default=None)
+  ap.add_argument('--seed', type=int, default=7, help='train-split seed stream for the metric data')
+  ap.add_argument('--out', default=DEFAULT_OUT)
+  args = ap.parse_args(argv)
+  preset = dict(PRESETS[args.preset])
+  if args.tasks:
+    preset['tasks'] = tuple(args.tasks.split(','))
+  for k in ('episodes', 'steps'):
+    if getattr(args, k):
+      preset[k] = getattr(args, k)
+      if k == 'steps':
+        for n in ('feat', 'probe', 'clip'):
+          preset.pop(f'{n}_steps', None)
+  t0 = time.time()
+  if args.data:
+    table, pairs, env_cfg = load_table(args.data.split(','))
+  else:
+    table, pairs, env_cfg = generate_table(preset['tasks'], preset['episodes'], preset['rollout_batch'],
+                                    args.seed, args.height, args.width)
+  summary = train_validate_freeze(table, env_cfg, preset, args.out, seed=0, pairs=pairs)
+  print(f'[done] {time.time() - t0:.0f}s; nets in {args.out} '
+        f'({"all passed" if summary["passed"] else "SOME FAILED validation"})')
+  return 0 if summary['passed'] else 1
+
+
+if __name__ == '__main__':
+  sys.exit(main())

@@ -1,0 +1,182 @@
+"""Closed-loop evaluation: oracle-subgoal loop end to end, determinism, records, aggregation."""
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from cotdiff_jax import models as models_lib, planner as planner_lib
+from cotdiff_jax.eval import records, rollouts, tables
+from envs.tabletop import env as envlib
+from experiments.configs import eval as eval_configs
+
+
+@pytest.fixture(scope='module')
+def setup():
+  cfg = eval_configs.get_config('tiny')
+  cfg.env.physics.pick_place_steps = 40  # the smallest allowed: same compile, quicker steps
+  env = eval_configs.make_eval_env(cfg, 'rearrange', 'L1')
+  models = models_lib.make_models(cfg.model)
+  # oracle_subgoal needs only F; a jitted init compiles faster than the eager one runs.
+  params = {'policy': jax.jit(models.init_policy)(jax.random.PRNGKey(0))}
+  loop = planner_lib.make_closed_loop(env, models, 'oracle_subgoal')
+  return env, models, params, loop
+
+
+def test_oracle_subgoal_is_the_simulated_oracle_step(setup):
+  env, models, params, loop = setup
+  keys = rollouts.eval_keys('rearrange', 'L1', 0, 0, 2)
+  states = loop.reset(keys)
+  plan = loop.plan(params, states, states.obs['rgb'], keys)
+  # Executing the oracle's own primitive must land exactly where the subgoal image shows objects.
+  after = loop.step(states, plan['oracle_action'])
+  np.testing.assert_array_equal(np.asarray(after.obs['rgb']), np.asarray(plan['subgoal']))
+  err = planner_lib.reach_error(loop.obj_pos(states), loop.obj_pos(after), plan['target_pos'],
+                                states.spec.active[:, :env.num_pickable])
+  assert np.all(np.asarray(err) < 1e-5)
+  # ... and that primitive moves something (the subgoal is not just the current frame).
+  assert np.any(np.asarray(plan['subgoal']) != np.asarray(states.obs['rgb']))
+
+
+def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
+  env, models, params, loop = setup
+  a, timing = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False)
+  T = env.step_limit
+  assert a['observations'].shape == (2, T + 1, len(env.cfg.views), env.cfg.height,
+                                     env.cfg.width, 3)
+  assert a['subgoals'].shape[:2] == (2, T) and a['actions'].shape == (2, T, 6)
+  done = a['success'] | (a['failure'] > 0)
+  assert done.all(), 'every episode ends by success, failure or the step limit'
+  assert np.all(a['steps'] == a['valid'].sum(1))
+  assert np.all(np.isfinite(a['reach_error'][a['valid']]))     # oracle_subgoal: target always known
+  assert np.all(np.isnan(a['reach_error'][~a['valid']]))
+  assert np.all(a['failure'][a['success']] == 0)
+  assert timing['first_plan_seconds'] and all(t > 0 for t in timing['first_plan_seconds'])
+  b, _ = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False)
+  assert a.keys() == b.keys()
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  # Records round trip, and the readable summary agrees with the arrays.
+  name = records.record_name('oracle_subgoal', 'rearrange', 'L1', 0)
+  records.save_records(str(tmp_path), name, a, {'method': 'oracle_subgoal'})
+  arrays, doc = records.load_records(str(tmp_path), name)
+  assert arrays.keys() == a.keys()
+  for k in a:
+    np.testing.assert_array_equal(arrays[k], a[k], err_msg=k)
+  assert [e['success'] for e in doc['episodes']] == a['success'].tolist()
+  assert doc['episodes'][0]['prompt'] and doc['episodes'][0]['steps'] == int(a['steps'][0])
+  assert sum(doc['failures'].values()) == int((~a['success']).sum())
+
+
+def test_records_refuse_object_arrays(tmp_path):
+  with pytest.raises(TypeError):
+    records.save_records(str(tmp_path), 'x', {'bad': np.array([{}, 1], dtype=object)}, {})
+
+
+def test_failure_tally():
+  t = records.tally_failures([0, 8, 8, 1, 0], [True, False, False, False, False])
+  assert t == {'none': 1, 'out_of_workspace': 1, 'step_limit': 2}
+
+
+def _outcome(task, seed, succ, n, actions=10, clipped=1):
+  return {'task': task, 'seed': seed, 'episodes': n, 'successes': succ, 'actions': actions,
+          'clipped': clipped, 'reach_sum': 0.0, 'reach_count': 0}
+
+
+def test_success_aggregation_per_family():
+  # rearrange tasks: seed rates 0.5 / 0.7 and 1.0 / 0.9; reasoning: one task, 0.1 / 0.3.
+  outs = [_outcome('rearrange', 0, 5, 10), _outcome('rearrange', 1, 7, 10),
+          _outcome('rearrange_then_restore', 0, 20, 20), _outcome('rearrange_then_restore', 1, 18, 20),
+          _outcome('same_shape', 0, 1, 10), _outcome('same_shape', 1, 3, 10)]
+  s = tables.summarize(outs)
+  r = s['tasks']['rearrange']
+  assert r['mean'] == pytest.approx(0.6) and r['std'] == pytest.approx(np.std([0.5, 0.7], ddof=1))
+  lo, hi = r['wilson_low'], r['wilson_high']
+  assert 0 < lo < 0.6 < hi < 1 and r['episodes'] == 20 and r['successes'] == 12
+  fam = s['families']['rearrange']
+  # Family rate per seed = mean of its tasks' rates (tasks weigh the same despite 10 vs 20 episodes).
+  assert fam['per_seed'] == pytest.approx([0.75, 0.8])
+  assert fam['successes'] == 50 and fam['episodes'] == 60
+  assert s['families']['overall']['per_seed'] == pytest.approx([(0.5 + 1.0 + 0.1) / 3, (0.7 + 0.9 + 0.3) / 3])
+  assert 'constraints' not in s['families']
+  assert s['families']['overall']['clipped_fraction'] == pytest.approx(6 / 60)
+  assert s['families']['overall']['reach_error'] is None
+  md = tables.markdown({'cotdiff': s})
+  assert '| cotdiff |' in md and 'n/a' in md
+
+
+def test_probe_reach_error_uses_decoded_subgoal_positions():
+  n, t, kp, k = 1, 3, 2, 2
+  obj_pos = np.zeros((n, t + 1, kp, 3), np.float32)
+  obj_pos[0, 1, 0, :2] = (0.5, 0.1)          # step 0 moved object 0 to (0.5, 0.1)
+  arrays = {'valid': np.array([[True, False, False]]), 'active': np.ones((n, kp), bool),
+            'obj_pos': obj_pos, 'subgoals': np.zeros((n, t, 1, 8, 8, 3), np.uint8),
+            'shape': np.zeros((n, k), np.int32), 'texture': np.zeros((n, k), np.int32)}
+
+  def decode(images, shape, texture):       # the probe reads object 0 at (0.5, 0.13), object 1 unmoved
+    out = np.zeros((images.shape[0], 6, 2))
+    out[:, 0] = (0.5, 0.13)
+    return out
+  err = rollouts.probe_reach_error(arrays, decode)
+  assert err[0, 0] == pytest.approx(0.03, abs=1e-6)   # only the moved object counts
+  assert np.isnan(err[0, 1:]).all()
+
+
+_QUICKSTART = os.environ.get('QUICKSTART_DIR', 'quickstart')
+
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(_QUICKSTART, 'quickstart.json')),
+                    reason='run python -m experiments.quickstart first (about 15 min on CPU)')
+def test_quickstart_outputs_show_learning():
+  with open(os.path.join(_QUICKSTART, 'quickstart.json')) as f:
+    r = json.load(f)
+  m = r['mask_iou']
+  assert m['stage1'] > m['all_zero'] and m['stage1'] > m['same_as_last'], m
+  o = r['eval']['oracle_subgoal']
+  assert o['one_object_episodes'] >= 3, o
+  assert o['one_object_success'] >= 0.6, o
+  assert os.path.isfile(os.path.join(_QUICKSTART, 'subgoal_chain.png'))
+
+
+def test_sweep_and_task_parsing():
+  from cotdiff_jax import eval as evallib
+  assert evallib.parse_sweep('steps=5,10;weights=1:1,1:2') == [
+      (5, (1.0, 1.0)), (5, (1.0, 2.0)), (10, (1.0, 1.0)), (10, (1.0, 2.0))]
+  assert evallib.parse_sweep('steps=4') == [(4, None)]
+  with pytest.raises(ValueError):
+    evallib.parse_sweep('eta=0.5')
+  assert evallib.parse_tasks('rearrange,constraints') == (
+      'rearrange', 'sweep_without_exceeding', 'sweep_without_touching')
+  assert evallib.parse_tasks('family:rearrange') == ('rearrange', 'rearrange_then_restore')
+  assert len(evallib.parse_tasks('all')) == 8
+  with pytest.raises(ValueError):
+    evallib.parse_tasks('nope')
+
+
+def test_unit_guidance_weights_run_one_pass_with_the_same_result():
+  from experiments.configs import model as model_configs
+  cfg = model_configs.model_config('tiny')
+  cfg.height, cfg.width = 16, 32
+  cfg.unet.update(base=8, mults=(1,), attn_levels=())
+  cfg.policy.update(conv_widths=(8, 8), conv_out=4, hidden=16)
+  models = models_lib.make_models(cfg)
+  pp = jax.jit(models.init_planner)(jax.random.PRNGKey(0))
+  img, prompt = models.dummy_inputs(2)
+  img = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
+  keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  fast = jax.jit(lambda pp: planner_lib.sample_subgoal(models, pp, img, img, prompt, keys,
+                                                      planner_lib.PlannerSettings(steps=2, weights=(1.0, 1.0))))(pp)
+  # The full guided form with unit weights telescopes to the conditional prediction.
+  from cotdiff_jax.diffusion import guidance, samplers
+
+  @jax.jit
+  def full(pp):
+    cond = models.condition(pp, img, img, prompt)
+    fn = guidance.guided(models.denoiser(pp, cond, img, 0),
+                         guidance.drop_patterns(cfg.diffusion.guidance_levels), np.ones(2, np.float32))
+    x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), img.shape[1:]))(keys)
+    return samplers.ddim_sample(fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), 2, 0.0,
+                                cfg.diffusion.prediction, cfg.diffusion.clip_x0)
+  full = full(pp)
+  np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)

@@ -1,0 +1,245 @@
+"""Metric nets (feature net, position probe, contrastive model), their validation and freezing, and the
+report, on small synthetic keyframe chains (numpy-drawn, in the rollout's format: compiling the real
+physics and renderer would cost more than this file's whole CPU budget; experiments.train_metric_nets
+runs the same code on real rollouts)."""
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from cotdiff_jax.metrics import features as featlib
+from cotdiff_jax.metrics import fid as fidlib
+from cotdiff_jax.metrics import instruction as instrlib
+from cotdiff_jax.metrics import probe as probelib
+from cotdiff_jax.metrics import validate as val
+from envs.tabletop import assets
+
+H, W, KP, N = 32, 64, 3, 2
+COLORS = np.array([t.color_a for t in assets.TEXTURES[:8]], np.uint8)
+
+
+def _xy_to_pixel(xy):
+  r = (xy[..., 0] - 0.25) / 0.5 * H - 0.5
+  c = (xy[..., 1] + 0.5) / 1.0 * W - 0.5
+  return np.round(r).astype(int), np.round(c).astype(int)
+
+
+def _draw(pos, shape, texture):
+  """Top view: a 5x5 glyph per object (shape picks the glyph, texture the colour); 'front': flipped."""
+  top = np.full((H, W, 3), 90, np.uint8)
+  ids = np.zeros((H, W), np.uint8)
+  glyphs = [np.ones((5, 5), bool), np.eye(5, dtype=bool) | np.eye(5, dtype=bool)[::-1],
+            np.pad(np.ones((5, 1), bool), ((0, 0), (2, 2))) | np.pad(np.ones((1, 5), bool), ((2, 2), (0, 0)))]
+  r, c = _xy_to_pixel(pos)
+  for k in range(pos.shape[0]):
+    g = glyphs[shape[k] % 3]
+    rr, cc = np.nonzero(g)
+    rr, cc = np.clip(rr + r[k] - 2, 0, H - 1), np.clip(cc + c[k] - 2, 0, W - 1)
+    top[rr, cc] = COLORS[texture[k]]
+    ids[rr, cc] = k + 1
+  front = top[::-1].copy()
+  return np.stack([top, front]), np.stack([ids, ids[::-1]])
+
+
+def synthetic_chains(e, seed=0):
+  rng = np.random.default_rng(seed)
+  pos = np.zeros((e, N + 1, KP, 3), np.float32)
+  frames = np.zeros((e, N + 1, 2, H, W, 3), np.uint8)
+  ids = np.zeros((e, N + 1, 2, H, W), np.uint8)
+  shape = np.stack([rng.permutation(3) for _ in range(e)]).astype(np.int32)
+  texture = rng.integers(0, 8, (e, KP)).astype(np.int32)
+  for i in range(e):
+    p = np.stack([rng.uniform(0.32, 0.68, KP), rng.uniform(-0.42, 0.42, KP)], -1)
+    for t in range(N + 1):
+      if t:   # one object moves per step, as an oracle's pick-place would
+        p = p.copy()
+        p[t - 1] = [rng.uniform(0.32, 0.68), rng.uniform(-0.42, 0.42)]
+      pos[i, t, :, :2] = p
+      frames[i, t], ids[i, t] = _draw(p, shape[i], texture[i])
+  length = 8
+  tokens = np.zeros((e, length), np.int32)
+  tokens[:, 0] = 1                       # [img:scene] then two words
+  tokens[:, 1:3] = rng.integers(3, 20, (e, 2))
+  img_ref = np.full((e, length), -1, np.int32)
+  img_ref[:, 0] = 0
+  bank = np.zeros((e, 1 + KP, 2, H, W, 3), np.uint8)
+  bank[:, 0] = frames[:, -1]             # the goal scene, as rearrange's prompts show it
+  return {
+      'frames': frames, 'frame_ids': ids, 'frame_valid': np.ones((e, N + 1), bool), 'obj_pos': pos,
+      'shape': shape, 'texture': texture, 'active': np.ones((e, KP), bool), 'success': np.ones((e,), bool),
+      'prompt_tokens': tokens, 'prompt_img_ref': img_ref, 'prompt_mask': tokens > 0,
+      'bank_images': bank, 'bank_mask': np.ones((e, 1 + KP), bool),
+  }
+
+
+PRESET = dict(steps=200, feat_steps=120, probe_steps=300, clip_steps=100, batch=16, lr=3e-3, max_images=2, feat_widths=(16, 32, 32, 32), feat_dim=32, probe_width=32,
+              clip_widths=(16, 16, 32, 32), clip_dim=32, held_out=0.3)
+
+
+@pytest.fixture(scope='module')
+def frozen(tmp_path_factory):
+  from experiments import train_metric_nets
+  out = str(tmp_path_factory.mktemp('metric_nets'))
+  table = featlib.keyframe_table(synthetic_chains(240))
+  env_cfg = {'views': ['top', 'front'], 'height': H, 'width': W}
+  summary = train_metric_nets.train_validate_freeze(table, env_cfg, PRESET, out, seed=0, log_every=0)
+  return out, summary, table
+
+
+def test_keyframe_table_rows_and_split_keep_episodes_apart():
+  t = featlib.keyframe_table(synthetic_chains(6))
+  assert t['images'].shape == (6 * (N + 1), 2, H, W, 3)
+  assert t['shape'].shape == (6 * (N + 1), featlib.MAX_SLOTS)
+  assert t['last'].sum() == 6 and (t['step'][t['last']] == N).all()
+  tr, ho = featlib.split_by_episode(t, 0.5, seed=1)
+  assert not set(tr['episode']) & set(ho['episode'])
+  assert len(tr['episode']) + len(ho['episode']) == len(t['episode'])
+  # Per-episode prompt pairs straight from the chain equal those rebuilt from the keyframe table.
+  c = synthetic_chains(6)
+  a, b = instrlib.episode_pairs(t), instrlib.episode_pairs_from_chain(c)
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  assert 'bank_images' not in featlib.keyframe_table(c, with_bank=False)
+
+
+def test_fid_of_identical_feature_sets_is_about_zero():
+  f = np.random.default_rng(0).normal(size=(300, 8))
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore')
+    assert abs(fidlib.fid_from_features(f, f.copy())[0]) < 1e-6
+
+
+def test_nets_train_and_pass_validation(frozen):
+  out, summary, _ = frozen
+  nets = summary['nets']
+  for name in val.NET_NAMES:
+    assert nets[name]['validation']['passed'], (name, nets[name]['validation'])
+  f = nets['features']['validation']
+  # At this size (n per half < 4 d) FID's finite-sample bias dominates, so validation leans on KID;
+  # FID must still order the sets.
+  assert not f['fid_reliable']
+  assert f['fid_halves'] < min(f['fid_noised'], f['fid_shuffled'])
+  assert f['kid_halves'] < 0.25 * min(f['kid_noised'], f['kid_shuffled'])
+  assert nets['probe']['validation']['object_accuracy'] >= 0.9
+  c = nets['contrastive']['validation']
+  assert c['retrieval_top1'] > 2 * c['chance'] and c['final_over_first'] >= 0.8
+
+
+def test_frozen_nets_load_with_checksum_and_refuse_tampering(frozen, tmp_path):
+  out, summary, table = frozen
+  bundle = val.load_metric_nets(out)
+  for name in val.NET_NAMES:
+    assert bundle['checksums'][name] == summary['nets'][name]['sha256']
+  feats = bundle['feature_fn'](table['images'][:5])
+  assert feats.shape == (5, PRESET['feat_dim']) and feats.dtype == np.float64
+  # Tamper with one parameter: loading must refuse.
+  import shutil
+  bad = str(tmp_path / 'bad')
+  shutil.copytree(out, bad)
+  with np.load(os.path.join(bad, 'probe.npz')) as z:
+    arrays = {k: z[k].copy() for k in z.files}
+  first = sorted(arrays)[0]
+  arrays[first] = arrays[first] + 1e-3
+  np.savez(os.path.join(bad, 'probe.npz'), **arrays)
+  with pytest.raises(ValueError, match='checksum'):
+    val.load_frozen(bad, 'probe')
+
+
+def test_state_grounded_score_tells_right_from_wrong_subgoals(frozen):
+  out, _, table = frozen
+  bundle = val.load_metric_nets(out)
+  chains = synthetic_chains(8, seed=123)    # unseen scenes
+  t = featlib.keyframe_table(chains)
+  valid = t['pickable'][:, :KP]
+  good = probelib.state_grounded_score(bundle['decode_fn'], t['images'], t['shape'], t['texture'],
+                                       t['pos'], valid)
+  # The same images judged against another episode's positions: almost never a match.
+  wrong = np.roll(t['pos'], 3 * (N + 1), axis=0)
+  bad = probelib.state_grounded_score(bundle['decode_fn'], t['images'], t['shape'], t['texture'],
+                                      wrong, valid)
+  assert good['score'] >= 0.6 and bad['score'] <= 0.2, (good['score'], bad['score'])
+
+
+def test_normalized_instruction_score_rises_to_one_along_the_gt_chain(frozen):
+  out, _, _ = frozen
+  bundle = val.load_metric_nets(out)
+  c = synthetic_chains(8, seed=321)
+  prompt = {k: c[k] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
+  # "Generated" = the ground-truth chain x_0 .. x_N itself: the final step must score exactly 1.
+  res = instrlib.normalized_scores(bundle['score_fn'], c['frames'], c['frames'][:, -1], prompt)
+  assert res['ratio'].shape == (8, N + 1)
+  np.testing.assert_allclose(res['mean'][-1], 1.0, atol=1e-5)
+  assert res['mean'][0] < res['mean'][-1] - 0.2
+
+
+def test_params_checksum_is_order_independent_and_sensitive():
+  a = {'b': {'w': np.ones((2, 2), np.float32)}, 'a': np.zeros(3, np.float32)}
+  b = {'a': np.zeros(3, np.float32), 'b': {'w': np.ones((2, 2), np.float32)}}
+  assert val.params_checksum(a) == val.params_checksum(b)
+  b['b']['w'] = b['b']['w'].astype(np.float64)
+  assert val.params_checksum(a) != val.params_checksum(b)
+
+
+def test_inception_loader_refuses_missing_file_and_never_downloads(tmp_path):
+  with pytest.raises(FileNotFoundError, match='Nothing is downloaded'):
+    featlib.load_inception_npz(str(tmp_path / 'absent.npz'))
+  np.savez(tmp_path / 'wrong.npz', x=np.zeros(2))
+  with pytest.raises(ValueError, match='Inception'):
+    featlib.load_inception_npz(str(tmp_path / 'wrong.npz'))
+
+
+def _records(method, chains, noise=0, seed=0):
+  e = chains['frames'].shape[0]
+  rng = np.random.default_rng(seed)
+  sub = chains['frames'][:, 1:].astype(np.int32)
+  if noise:
+    sub = np.clip(sub + rng.normal(0, noise, sub.shape), 0, 255)
+  return {
+      'episode_index': np.arange(e, dtype=np.int32),
+      **{k: chains[k] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask',
+                                 'shape', 'texture', 'obj_pos')},
+      'observations': chains['frames'], 'subgoals': sub.astype(np.uint8),
+      'actions': np.zeros((e, N, 6), np.float32), 'valid': np.ones((e, N), bool),
+      'clipped': np.zeros((e, N), bool), 'refused': np.zeros((e, N), bool),
+      'reach_error': np.full((e, N), np.nan, np.float32), 'success': np.ones((e,), bool),
+      'failure': np.zeros((e,), np.int32), 'steps': np.full((e,), N, np.int32), 'active': chains['active'],
+  }
+
+
+def _eval_json(method, level, overall):
+  fam = {f: dict(mean=overall, std=0.05, episodes=12, successes=6, wilson_low=0.2, wilson_high=0.8,
+                 clipped_fraction=0.0, reach_error=None) for f in ('rearrange', 'reasoning', 'constraints', 'overall')}
+  return dict(method=method, level=level, views=['top', 'front'], eval_seeds=[0, 1, 2], tasks=['rearrange'],
+              models={'planner': {'params': 1000, 'step': 10, 'source': 'runs/x'}}, summary={'families': fam, 'tasks': {}},
+              command='synthetic', git_commit='none')
+
+
+def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
+  from cotdiff_jax.eval import records
+  from experiments import report
+  out, summary, _ = frozen
+  chains = synthetic_chains(6, seed=77)
+  rec_dir, eval_dir = tmp_path / 'records', tmp_path / 'evals'
+  eval_dir.mkdir()
+  for method, noise in (('oracle_subgoal', 0), ('cotdiff', 30)):
+    meta = dict(method=method, task='rearrange', level='L1', split='eval', seed=0)
+    records.save_records(str(rec_dir), records.record_name(method, 'rearrange', 'L1', 0),
+                         _records(method, chains, noise), meta)
+    for level, v in (('L1', 0.5), ('L2', 0.4)):
+      with open(eval_dir / f'{method}_{level}.json', 'w') as f:
+        json.dump(_eval_json(method, level, v), f)
+  md = str(tmp_path / 'results.md')
+  rc = report.main(['--evals', str(eval_dir), '--records', str(rec_dir), '--metric_nets', out,
+                    '--out', md, '--fig_dir', str(tmp_path / 'img')])
+  assert rc == 0
+  text = open(md).read()
+  assert 'CoTDiffusion (paper) | - | 59.0 | 51.7 | 83.1 | 64.6' in text
+  assert 'VIMA (paper) | - | 43.1 | 38.2 | 67.2 | 49.5' in text
+  assert featlib.FEATURE_NAME in text and instrlib.CONTRASTIVE_NAME in text
+  assert summary['nets']['features']['sha256'][:16] in text
+  assert '| cotdiff | rearrange |' in text and '50.0 ± 5.0' in text and 'planner: 10' in text
+  for fig in ('fig4_chains_cotdiff.png', 'fig5_instruction_following.png', 'fig6_generalization.png'):
+    with open(tmp_path / 'img' / fig, 'rb') as f:
+      assert f.read(8) == b'\x89PNG\r\n\x1a\n'
