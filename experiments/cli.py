@@ -66,3 +66,20 @@ def write_json(path: str, obj) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(path, 'w') as f:
     json.dump(obj, f, indent=1, sort_keys=True)
+
+
+def stage_command(stage: str):
+  """The main() of a training-stage command (flags: --config, --config.x=y, --resume)."""
+  config = define_config('train')
+  resume = flags.DEFINE_bool('resume', False, 'continue from the latest checkpoint of this stage')
+
+  def main(argv):
+    del argv
+    from cotdiff_jax.train import sharding
+    sharding.maybe_initialize_distributed()        # before any other JAX call
+    from cotdiff_jax.train import loop
+    c = config.value
+    hooks = loop.grid_hooks(c) if stage == 'diffusion' else None
+    loop.run_stage(c, stage, resume=resume.value, command=command_line(), make_hooks=hooks)
+
+  return main

@@ -3,23 +3,11 @@
 Policy F by imitation (x_i, x_{i+1}) -> oracle primitive; --config.policy.head=abstract trains the VIMA-style baseline (prompt, x_i) -> primitive.
 Checkpoints: <workdir>/policy/ckpt, logs: <workdir>/policy/logs (docs/training.md).
 """
-from absl import app, flags
+from absl import app
 
 from experiments import cli
 
-_CONFIG = cli.define_config('train')
-_RESUME = flags.DEFINE_bool('resume', False, 'continue from the latest checkpoint of this stage')
-
-
-def main(argv):
-  del argv
-  from cotdiff_jax.train import sharding
-  sharding.maybe_initialize_distributed()        # before any other JAX call
-  from cotdiff_jax.train import loop
-  c = _CONFIG.value
-  loop.run_stage(c, 'policy', resume=_RESUME.value, command=cli.command_line(),
-                 make_hooks=None)
-
+main = cli.stage_command('policy')
 
 if __name__ == '__main__':
   app.run(main)
