@@ -26,6 +26,7 @@ from cotdiff_jax.metrics import fid as fidlib
 from cotdiff_jax.metrics import features as featlib
 from cotdiff_jax.metrics import instruction as instrlib
 from cotdiff_jax.metrics import probe as probelib
+from cotdiff_jax.train import release
 
 NET_NAMES = ('features', 'probe', 'contrastive')
 FORMAT = 'cotdiff_jax.metric_net'
@@ -33,29 +34,10 @@ FORMAT = 'cotdiff_jax.metric_net'
 
 # ------------------------------------------------------------------------------------------ freezing
 
-def _flatten(params) -> dict[str, np.ndarray]:
-  flat = {}
-  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-    key = '/'.join(str(getattr(p, 'key', getattr(p, 'idx', p))) for p in path)
-    flat[key] = np.asarray(leaf)
-  return flat
-
-
-def _unflatten(flat: dict[str, np.ndarray]) -> dict:
-  tree: dict = {}
-  for key, value in flat.items():
-    node = tree
-    *parents, last = key.split('/')
-    for p in parents:
-      node = node.setdefault(p, {})
-    node[last] = value
-  return tree
-
-
 def params_checksum(params) -> str:
   """sha256 over every parameter's path, dtype, shape and bytes, in sorted path order."""
   h = hashlib.sha256()
-  for key, arr in sorted(_flatten(params).items()):
+  for key, arr in sorted(release.flatten_params(params).items()):
     a = np.ascontiguousarray(arr)
     h.update(f'{key}|{a.dtype.str}|{a.shape}|'.encode())
     h.update(a.tobytes())
@@ -66,7 +48,7 @@ def save_frozen(directory: str, name: str, params, meta: dict) -> str:
   """Write <name>.npz and <name>.json; returns the checksum."""
   os.makedirs(directory, exist_ok=True)
   checksum = params_checksum(params)
-  flat = _flatten(params)
+  flat = release.flatten_params(params)
   tmp = os.path.join(directory, f'.{name}.tmp.npz')
   np.savez(tmp, **flat)
   os.replace(tmp, os.path.join(directory, f'{name}.npz'))
@@ -87,7 +69,7 @@ def load_frozen(directory: str, name: str) -> tuple[dict, dict]:
   if meta.get('format') != FORMAT:
     raise ValueError(f'{js}: format {meta.get("format")!r} is not {FORMAT!r}')
   with np.load(npz, allow_pickle=False) as z:
-    params = _unflatten({k: np.asarray(z[k]) for k in z.files})
+    params = release.unflatten_params({k: np.asarray(z[k]) for k in z.files})
   got = params_checksum(params)
   if got != meta['sha256']:
     raise ValueError(f'{npz}: params checksum {got[:12]} != recorded {meta["sha256"][:12]}: '

@@ -12,6 +12,8 @@ import hashlib
 import json
 import os
 
+from collections.abc import Mapping
+
 import jax
 import ml_dtypes
 import numpy as np
@@ -22,16 +24,18 @@ FORMAT = 'cotdiff_jax.release'
 PARAMS_FILE, MANIFEST = 'params.npz', 'manifest.json'
 
 
-def _flatten(tree, prefix=''):
-  if isinstance(tree, dict):
+def flatten_params(tree, prefix=''):
+  """Nested parameter dicts -> {'a/b/c': array} (the npz layout of releases and frozen metric nets)."""
+  if isinstance(tree, Mapping):
     out = {}
     for k, v in tree.items():
-      out.update(_flatten(v, f'{prefix}{k}/'))
+      out.update(flatten_params(v, f'{prefix}{k}/'))
     return out
   return {prefix[:-1]: np.asarray(tree)}
 
 
-def _unflatten(flat: dict) -> dict:
+def unflatten_params(flat: dict) -> dict:
+  """Inverse of flatten_params."""
   out: dict = {}
   for path, v in flat.items():
     node = out
@@ -56,7 +60,7 @@ def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'e
   if dtype not in ('bfloat16', 'float32'):
     raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
   params, meta = checkpoint.load_params(ckpt_dir, which=which, step=step)
-  flat = _flatten(params)
+  flat = flatten_params(params)
   arrays, bf16 = {}, []
   for k, v in flat.items():
     if np.issubdtype(v.dtype, np.floating):
@@ -103,4 +107,4 @@ def load_release(out_dir: str, as_float32: bool = True):
         if as_float32:
           v = v.astype(np.float32)
       flat[k] = v
-  return _unflatten(flat), manifest
+  return unflatten_params(flat), manifest
