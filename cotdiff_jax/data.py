@@ -64,13 +64,18 @@ def pad_steps(chains: dict, n: int) -> dict:
 
 
 def concat_chains(parts: list[dict]) -> dict:
-  """Mix chains of several tasks: pad banks and step axes, then concatenate the episodes."""
+  """Mix chains of several tasks: pad banks, step axes and the moved-object slots (families have
+  different slot counts), then concatenate the episodes."""
   size = max(p['bank_images'].shape[1] for p in parts)
   n = max(p['actions'].shape[1] for p in parts)
   parts = [pad_steps(pad_bank({k: p[k] for k in CHAIN_FIELDS}, size), n) for p in parts]
   xp = jnp if isinstance(parts[0]['actions'], jax.Array) else np
   # shape/active have K per family; the batch only needs the moved object's symmetry, precompute it
   sym = [moved_symmetry(p) for p in parts]
+  k_max = max(p['moved'].shape[-1] for p in parts)
+  parts = [dict(p, moved=xp.concatenate(
+      [p['moved'], xp.zeros(p['moved'].shape[:-1] + (k_max - p['moved'].shape[-1],), bool)], -1))
+      for p in parts]
   out = {k: xp.concatenate([p[k] for p in parts], 0) for k in CHAIN_FIELDS if k != 'shape'}
   out['step_symmetry'] = xp.concatenate(sym, 0)
   return out

@@ -103,10 +103,17 @@ def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None):
   batched = jax.vmap(functools.partial(episode_rollout, env))
   jitted = jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
 
-  def run(keys):
+  def place(keys):
     b = keys.shape[0]
     if b % mesh.size:
       raise ValueError(f'batch {b} must be a multiple of the device count {mesh.size}')
-    return jitted(jax.device_put(keys, sharding))
+    return jax.device_put(keys, sharding)
 
+  def run(keys):
+    return jitted(place(keys))
+
+  # run.compile(keys) -> an executable for keys of that shape, called as exe(run.place(keys)); lets a
+  # caller compile several tasks' rollouts in parallel threads (XLA compiles outside the GIL).
+  run.compile = lambda keys: jitted.lower(place(keys)).compile()
+  run.place = place
   return run

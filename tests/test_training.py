@@ -154,3 +154,44 @@ def test_export_round_trip(tmp_path, dtype):
     f.write(b'x')
   with pytest.raises(ValueError, match='sha256'):
     release.load_release(str(tmp_path / 'rel'))
+
+
+def test_deadline_saves_stops_and_resume_finishes_exactly(tmp_path):
+  full = loop.run_stage(tiny(tmp_path / 'a'), 'policy', progress=False)
+  b = tiny(tmp_path / 'b')
+  cut = loop.run_stage(b, 'policy', progress=False, deadline=0.0)    # long past: stop after step 1
+  assert not cut.finished and cut.step == 1
+  assert checkpoint.latest_step(cut.ckpt_dir) == 1
+  resumed = loop.run_stage(b, 'policy', progress=False, resume=True)
+  assert resumed.finished and resumed.step == full.step == 4
+  for x, y in zip(jax.tree.leaves(full.state.params), jax.tree.leaves(resumed.state.params)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+def test_release_dir_loads_like_its_checkpoint(tmp_path):
+  from cotdiff_jax import eval as evallib
+  c = tiny(tmp_path)
+  params = {'a': {'k': jnp.linspace(-1, 1, 6).reshape(2, 3)}}
+  _fake_ckpt(tmp_path / 'ck', 'policy', c, params)
+  release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype='float32')
+  p_ck, m_ck = evallib.load_weights(str(tmp_path / 'ck'))
+  p_rel, m_rel = evallib.load_weights(str(tmp_path / 'rel'))
+  np.testing.assert_array_equal(p_ck['a']['k'], p_rel['a']['k'])
+  for k in ('stage', 'step', 'model_config', 'env_config', 'policy_head', 'env_config_hash'):
+    assert m_rel[k] == m_ck[k], k
+
+
+def test_susie_variants_drop_alignment_and_use_subprompts():
+  c = tiny()
+  c.diffusion.variant = 'susie'
+  assert T.resolve(c).diffusion.cond_dropout.align == 1.0
+  c.diffusion.variant = 'nope'
+  with pytest.raises(ValueError, match='diffusion.variant'):
+    T.validate(c)
+  b = {'prompt_tokens': jnp.full((2, 6), 7), 'prompt_img_ref': jnp.zeros((2, 6), jnp.int32),
+       'prompt_mask': jnp.ones((2, 6), bool), 'sub_tokens': jnp.full((2, 3), 9),
+       'sub_img_ref': jnp.zeros((2, 3), jnp.int32), 'sub_mask': jnp.ones((2, 3), bool),
+       'bank_images': jnp.zeros((2, 1, 1, 4, 4, 3), jnp.uint8), 'bank_mask': jnp.ones((2, 1), bool)}
+  p = stages.step_prompt(b, subprompt=True)
+  assert p.tokens.shape == (2, 6) and (p.tokens[:, :3] == 9).all() and not p.mask[:, 3:].any()
+  assert (stages.step_prompt(b, subprompt=False).tokens == 7).all()

@@ -34,12 +34,34 @@ def parse_tasks(spec: str):
 
 
 def _ckpt_dir(c, which: str) -> str:
+  """A stage checkpoint dir or a release dir (experiments.export); 'auto' looks in the workdir for
+  <stage>/ckpt (a training run) and then <stage>/manifest.json (a folder of releases, e.g. releases/gpu)."""
   v = c.ckpt[which]
   if v != 'auto':
     return v
   stage = {'planner': 'diffusion', 'policy': 'policy', 'abstract': 'abstract'}[which]
-  d = os.path.join(c.workdir, stage, 'ckpt')
-  return d if os.path.isdir(d) else ''
+  # The SuSIE rows use their own trained planner (experiments.train_all stage susie / susie_subprompt)
+  # when there is one, else the CoTDiffusion planner with z_align dropped (said in the provenance).
+  candidates = ([c.method] if which == 'planner' and c.method in ('susie', 'susie_subprompt') else []) + [stage]
+  for name in candidates:
+    d = os.path.join(c.workdir, name, 'ckpt')
+    if os.path.isdir(d):
+      return d
+    r = os.path.join(c.workdir, name)
+    if os.path.isfile(os.path.join(r, 'manifest.json')):
+      return r
+  return ''
+
+
+def load_weights(directory: str, which: str = 'ema'):
+  """(params as numpy, metadata) from a checkpoint dir or a release dir."""
+  from cotdiff_jax.train import checkpoint, release
+  if release.is_release(directory):
+    params, manifest = release.load_release(directory)
+    if manifest.get('which') != which:
+      print(f'note: release {directory} holds {manifest.get("which")!r} weights (asked for {which!r})')
+    return params, release.meta_of_manifest(manifest)
+  return checkpoint.load_params(directory, which)
 
 
 def _count(tree) -> int:
@@ -52,7 +74,7 @@ def _provenance(tree, directory, meta) -> dict:
   if not directory:
     return {'source': 'fresh', 'params': _count(tree)}
   keep = ('stage', 'step', 'git_commit', 'env_config_hash', 'saved_at', 'tasks', 'global_batch',
-          'policy_head')
+          'policy_head', 'release_sha256', 'release_dtype')
   out = {'source': os.path.abspath(directory), 'params': _count(tree)}
   out.update({k: meta.get(k) for k in keep if k in meta})
   tc = meta.get('train_config') or {}
@@ -70,11 +92,10 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
   import ml_collections
 
   from cotdiff_jax import models as models_lib
-  from cotdiff_jax.train import checkpoint
   loaded = {}
   for which in ('planner', 'policy', 'abstract'):
     d = _ckpt_dir(c, which)
-    loaded[which] = (d, *checkpoint.load_params(d, c.ckpt.which)) if d else (d, None, {})
+    loaded[which] = (d, *load_weights(d, c.ckpt.which)) if d else (d, None, {})
   heads = {'policy': 'policy', 'abstract': 'abstract'}
   for which, head in heads.items():
     got = loaded[which][2].get('policy_head')

@@ -145,6 +145,13 @@ def read_meta(directory: str, step: int | None = None) -> dict:
   return mgr.restore(step, args=ocp.args.Composite(**{META: ocp.args.JsonRestore()}))[META]
 
 
+def latest_step(directory: str) -> int | None:
+  """The newest step saved in a stage's checkpoint dir (None when it holds none)."""
+  if not os.path.isdir(directory) or not os.listdir(directory):
+    return None
+  return _reader(directory).latest_step()
+
+
 def load_params(directory: str, which: str = 'ema', step: int | None = None):
   """(params, meta) for evaluation: the EMA ('ema') or raw ('params') weights as numpy arrays,
   from the latest checkpoint (or `step`). Optimizer moments are not read."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from typing import Any, Callable, Sequence
 
 import jax
@@ -49,6 +50,7 @@ class StageResult:
   log_dir: str
   summary: str
   last_metrics: dict
+  finished: bool = True           # False when a deadline stopped it before c.steps (resume to go on)
 
 
 def stage_meta(c, stage: str, model_cfg, global_batch: int, command: str | None = None, **extra) -> dict:
@@ -77,7 +79,10 @@ def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
   params = stages.stage_params(stage, all_params, c.policy.head)
   notes = {}
   freeze = False
-  if stage == 'diffusion':
+  if stage == 'diffusion' and c.diffusion.variant != 'cotdiff':
+    print(f'[diffusion] variant {c.diffusion.variant}: no alignment module (z_align always dropped), '
+          'no stage-1 checkpoint', flush=True)
+  elif stage == 'diffusion':
     s1 = resolve_stage1_dir(c)
     if s1 is None:
       print('[diffusion] no stage-1 checkpoint (run experiments.pretrain_align first, or set '
@@ -94,8 +99,11 @@ def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
 
 def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int | None = None,
               command: str | None = None, progress: bool = True, hooks: Sequence[Hook] = (),
-              make_hooks: Callable | None = None) -> StageResult:
+              make_hooks: Callable | None = None, deadline: float | None = None) -> StageResult:
   """Trains one stage to c.steps (or stops after step `stop_at`, unsaved, to simulate a crash).
+
+  deadline: a time.time() after which the run saves a checkpoint at the current step and returns
+  with finished=False; `resume=True` later continues it exactly (machines lent for minutes at a time).
 
   source: a data source (source.py) to use instead of the configured one. make_hooks(models, source,
   log_dir) -> hooks, for hooks that need the models (the stage-2 PNG grid).
@@ -146,7 +154,8 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
       state, metrics = update(state, batch)
       pending.append((step, metrics))
       done = step + 1
-      saving = done % c.ckpt.every == 0 or done == c.steps
+      out_of_time = deadline is not None and time.time() > deadline and done < end
+      saving = done % c.ckpt.every == 0 or done == c.steps or out_of_time
       if saving or done % c.log_every == 0 or done == end:
         # The guard must run before any save, so a bad step never reaches the disk.
         for s, m in pending:
@@ -158,6 +167,10 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
         last_saved = done
       for h in hooks:
         h(done, state)
+      if out_of_time:
+        print(f'[{stage}] deadline reached at step {done}/{c.steps}: saved; --resume continues',
+              flush=True)
+        break
   finally:
     mgr.wait_until_finished()
   step = int(jax.device_get(state.step))
@@ -165,7 +178,7 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
   summary = writer.close(checkpoint=where, step=step)
   mgr.close()
   return StageResult(state=state, step=step, ckpt_dir=ckpt_dir, log_dir=log_dir, summary=summary,
-                     last_metrics=dict(writer.last))
+                     last_metrics=dict(writer.last), finished=step >= c.steps)
 
 
 # ------------------------------------------------------------------------- stage-2 PNG grid

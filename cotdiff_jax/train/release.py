@@ -81,10 +81,27 @@ def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'e
       command=meta.get('command'), steps=meta.get('step'), commit=meta.get('git_commit'),
       export_commit=checkpoint.git_commit(), checkpoint=os.path.abspath(ckpt_dir),
       params_file=PARAMS_FILE, sha256=sha256_file(os.path.join(out_dir, PARAMS_FILE)),
-      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())))
+      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())),
+      policy_head=meta.get('policy_head'), global_batch=meta.get('global_batch'),
+      tasks=meta.get('tasks'), saved_at=meta.get('saved_at'), devices=meta.get('devices'))
   with open(os.path.join(out_dir, MANIFEST), 'w') as f:
     json.dump(manifest, f, indent=1, sort_keys=True)
   return manifest
+
+
+def is_release(path: str) -> bool:
+  return os.path.isfile(os.path.join(path, MANIFEST))
+
+
+def meta_of_manifest(manifest: dict) -> dict:
+  """A release manifest in the shape of a checkpoint's metadata (what evaluation reads)."""
+  return dict(stage=manifest.get('stage'), step=manifest.get('steps'), model_config=manifest.get('model_config'),
+              env_config=manifest.get('env_config'), env_config_hash=manifest.get('env_hash'),
+              train_config=manifest.get('config'), git_commit=manifest.get('commit'),
+              command=manifest.get('command'), policy_head=manifest.get('policy_head'),
+              global_batch=manifest.get('global_batch'), tasks=manifest.get('tasks'),
+              saved_at=manifest.get('saved_at'), release_sha256=manifest.get('sha256'),
+              release_dtype=manifest.get('dtype'))
 
 
 def load_release(out_dir: str, as_float32: bool = True):

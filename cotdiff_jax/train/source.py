@@ -59,18 +59,27 @@ class OnDeviceSource(_Source):
     from envs.tabletop import env as envlib
     self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
     self._rollout = rollout
-    self._fns = {}
+    self._fns, self._exe = {}, None
     for t in self.tasks:
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
       self._fns[t] = rollout.make_rollout_fn(envlib.make_env(t, level, cfg))
 
+  def _executables(self, keys: dict) -> dict:
+    """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
+    the same shapes, so later refreshes reuse them)."""
+    if self._exe is None:
+      from concurrent.futures import ThreadPoolExecutor
+      with ThreadPoolExecutor(max_workers=len(self.tasks)) as pool:
+        futures = {t: pool.submit(self._fns[t].compile, keys[t]) for t in self.tasks}
+        self._exe = {t: f.result() for t, f in futures.items()}
+    return self._exe
+
   def chains(self, refresh: int) -> dict:
-    parts = []
-    for t in self.tasks:
-      keys = self._rollout.episode_keys(t, self.level, 'train', self.seed, refresh * self.episodes,
-                                        self.episodes)
-      parts.append(self._fns[t](keys))
+    keys = {t: self._rollout.episode_keys(t, self.level, 'train', self.seed, refresh * self.episodes,
+                                          self.episodes) for t in self.tasks}
+    exe = self._executables(keys)
+    parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
     out = datalib.concat_chains(parts)
     if not bool(jnp.any(out['success'])):
       raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '

@@ -84,9 +84,23 @@ def make_align_loss(models, bce_weight: float = 1.0, dice_weight: float = 1.0):
   return loss_fn
 
 
-def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mask_weight: float = 0.0):
+def step_prompt(batch: dict, subprompt: bool) -> Prompt:
+  """The episode prompt, or (SuSIE with sub-prompts) the step's privileged sub-prompt padded to the
+  prompt length."""
+  if not subprompt:
+    return Prompt.from_batch(batch)
+  from cotdiff_jax.planner import pad_prompt
+  tokens, img_ref, mask = pad_prompt(batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
+                                     batch['prompt_tokens'].shape[-1])
+  return Prompt(tokens=tokens, img_ref=img_ref, mask=mask, bank_images=batch['bank_images'],
+                bank_mask=batch['bank_mask'])
+
+
+def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mask_weight: float = 0.0,
+                        subprompt: bool = False):
   """Eq. 2: forward E(noisy x_{i+1} | x_i, z_align^i, P, dir 0) and backward
-  E(noisy x_i | x_{i+1}, z_align^i, P, dir 1), one z_align^i = S(x_0, x_i, P) for both."""
+  E(noisy x_i | x_{i+1}, z_align^i, P, dir 1), one z_align^i = S(x_0, x_i, P) for both. subprompt: P is
+  the step's sub-prompt (the SuSIE-with-sub-prompts baseline)."""
   if not (forward or backward):
     raise ValueError('diffusion loss needs the forward or the backward term')
   d = models.cfg.diffusion
@@ -107,7 +121,7 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
     k_t, k_f, k_b = jax.random.split(rng, 3)
     b = batch['xi'].shape[0]
     t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
-    cond = models.condition(params, batch['x0'], batch['xi'], Prompt.from_batch(batch))
+    cond = models.condition(params, batch['x0'], batch['xi'], step_prompt(batch, subprompt))
     aux, loss = {}, jnp.zeros((), jnp.float32)
     if forward:
       aux['loss_forward'] = term(params, cond, batch['xnext'], batch['xi'], 0, t, k_f)
@@ -149,7 +163,8 @@ def make_loss(stage: str, models, c):
   if stage == 'align':
     return make_align_loss(models, c.align.bce_weight, c.align.dice_weight)
   if stage == 'diffusion':
-    return make_diffusion_loss(models, c.diffusion.forward, c.diffusion.backward, c.diffusion.mask_weight)
+    return make_diffusion_loss(models, c.diffusion.forward, c.diffusion.backward, c.diffusion.mask_weight,
+                               subprompt=c.diffusion.variant == 'susie_subprompt')
   if stage == 'policy':
     return make_policy_loss(models, c.policy.head)
   raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")

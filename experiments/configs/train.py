@@ -23,6 +23,9 @@ PRESETS = ('tiny', 'gpu')
 STAGES = ('align', 'diffusion', 'policy')
 POLICY_HEADS = ('policy', 'abstract')
 SOURCES = ('auto', 'ondevice', 'dataset', 'synthetic')
+# Stage-2 variants: CoTDiffusion, and the SuSIE-style baselines (the same E trained without the
+# alignment module, conditioned on the task prompt or on the privileged step-wise sub-prompt).
+DIFFUSION_VARIANTS = ('cotdiff', 'susie', 'susie_subprompt')
 
 
 def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
@@ -59,6 +62,7 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
 
   c.align = ml_collections.ConfigDict(dict(bce_weight=1.0, dice_weight=1.0, ema_decay=0.99))
   c.diffusion = ml_collections.ConfigDict(dict(
+      variant='cotdiff',            # DIFFUSION_VARIANTS; the susie ones ignore stage1_ckpt
       stage1_ckpt='auto',           # 'auto' = <workdir>/align/ckpt if it exists, '' = none
       freeze_align=True,            # keep S (vision, prompt encoder, alignment, mask head) frozen
       forward=True, backward=True,  # Eq. 2's two terms (ablations switch either off)
@@ -105,6 +109,8 @@ def resolve(c) -> ml_collections.ConfigDict:
   m.unet.frame_concat = bool(d.frame_concat)
   m.diffusion.bidirectional = bool(d.backward)
   m.diffusion.cond_dropout = ml_collections.ConfigDict(dict(d.cond_dropout))
+  if d.variant != 'cotdiff':
+    m.diffusion.cond_dropout.align = 1.0      # E never sees z_align: no alignment module
   m.views = tuple(c.env.views)
   model_configs.validate_model_config(m)
   return m
@@ -152,6 +158,8 @@ def validate(c, stage: str | None = None) -> None:
   if c.align.bce_weight + c.align.dice_weight <= 0:
     bad('align.bce_weight', c.align.bce_weight, 'bce_weight + dice_weight > 0')
   s2 = c.diffusion
+  if s2.variant not in DIFFUSION_VARIANTS:
+    bad('diffusion.variant', s2.variant, DIFFUSION_VARIANTS)
   if not (s2.forward or s2.backward):
     bad('diffusion.forward', s2.forward, 'forward or backward (or both) on')
   if s2.freeze_align and s2.mask_weight > 0:

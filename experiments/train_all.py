@@ -1,0 +1,123 @@
+"""Every training stage in one process, sharing one data source (its rollouts compile once):
+
+  python -m experiments.train_all [--config=experiments/configs/train.py:gpu] [--stages policy,align,diffusion,abstract]
+      [--stage_steps policy=3000,align=1500,diffusion=6000,abstract=3000] [--minutes 9] [--resume]
+      [--export DIR]
+
+The same loop as experiments.train_policy / pretrain_align / finetune_diffusion (one checkpoint dir per
+stage under <workdir>: policy/, align/, diffusion/, abstract/), run in the order given. --minutes is a
+wall-clock budget for the whole command: when it runs out, the current stage saves a checkpoint at its
+step and the command stops; the same command with --resume continues every stage exactly where it was
+(machines that are lent for minutes at a time). A stage already at its step count is skipped. A stage
+that needs an earlier one (diffusion needs align) is not started until that one has finished.
+--export writes a parameters-only release of every finished stage to DIR/<stage> (experiments.export).
+"""
+from __future__ import annotations
+
+import os
+import time
+
+from absl import app, flags
+
+from experiments import cli
+
+ALL_STAGES = ('policy', 'align', 'diffusion', 'abstract', 'susie', 'susie_subprompt')
+
+_CONFIG = cli.define_config('train')
+_STAGES = flags.DEFINE_list('stages', ['policy', 'align', 'diffusion', 'abstract'],
+                            f'stages in order, of {ALL_STAGES}')
+_STAGE_STEPS = flags.DEFINE_string('stage_steps', '', "per-stage steps, e.g. 'policy=3000,diffusion=6000' "
+                                   '(default: config.steps for each)')
+_MINUTES = flags.DEFINE_float('minutes', 0.0, 'wall-clock budget of the command (0 = none)')
+_RESUME = flags.DEFINE_bool('resume', False, 'continue every stage from its latest checkpoint')
+_EXPORT = flags.DEFINE_string('export', '', 'write releases of finished stages to DIR/<stage>')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'tqdm progress bars (--noprogress for log files)')
+_EXPORT_DTYPE = flags.DEFINE_enum('export_dtype', 'bfloat16', ['bfloat16', 'float32'], 'release dtype')
+
+
+def parse_stage_steps(spec: str, stages) -> dict:
+  out = {}
+  for part in filter(None, (p.strip() for p in spec.split(','))):
+    name, _, value = part.partition('=')
+    if name not in ALL_STAGES or not value.isdigit() or int(value) < 1:
+      raise ValueError(f"--stage_steps: {part!r} is invalid; allowed: <stage>=<steps >= 1>, stage in {ALL_STAGES}")
+    out[name] = int(value)
+  unknown = [s for s in stages if s not in ALL_STAGES]
+  if unknown:
+    raise ValueError(f'--stages: {unknown} unknown; allowed: {ALL_STAGES}')
+  return out
+
+
+def stage_config(c, name: str, steps: int | None):
+  """(loop stage, config) of a pipeline stage; 'abstract' is the policy stage with the abstract head,
+  'susie' / 'susie_subprompt' the diffusion stage of that variant, each in <workdir>/<name>."""
+  s = c.copy_and_resolve_references()
+  if steps:
+    s.steps = steps
+    s.optim.total_steps = steps
+  if name in ('abstract', 'susie', 'susie_subprompt'):
+    s.ckpt.dir = os.path.join(c.workdir, name, 'ckpt')
+    s.log_dir = os.path.join(c.workdir, name, 'logs')
+  if name == 'abstract':
+    s.policy.head = 'abstract'
+    return 'policy', s
+  if name in ('susie', 'susie_subprompt'):
+    s.diffusion.variant = name
+    return 'diffusion', s
+  if name == 'policy':
+    s.policy.head = 'policy'
+  return name, s
+
+
+def main(argv):
+  del argv
+  t0 = time.time()
+  deadline = t0 + 60.0 * _MINUTES.value if _MINUTES.value > 0 else None
+  from cotdiff_jax.train import sharding
+  sharding.maybe_initialize_distributed()
+  c = _CONFIG.value
+  steps = parse_stage_steps(_STAGE_STEPS.value, _STAGES.value)
+  from experiments.configs import train as train_cfg
+  plan = [(name, *stage_config(c, name, steps.get(name))) for name in _STAGES.value]
+  for name, stage, s in plan:
+    train_cfg.validate(s, stage)
+  from cotdiff_jax.train import checkpoint, loop, source as source_lib
+  gb = sharding.global_batch_size(c.per_device_batch, sharding.make_mesh())
+  source = source_lib.make_source(c, gb)
+  finished = {}
+  for name, stage, s in plan:
+    ckpt_dir = train_cfg.stage_dirs(s, stage)[0]
+    latest = checkpoint.latest_step(ckpt_dir) if os.path.isdir(ckpt_dir) else None
+    if latest is not None and latest >= s.steps:
+      print(f'[train_all] {name}: already at step {latest}/{s.steps}, skipped', flush=True)
+      finished[name] = True
+      continue
+    if name == 'diffusion' and 'align' in finished and not finished['align']:
+      print('[train_all] diffusion waits for align to finish', flush=True)
+      finished[name] = False
+      continue
+    if deadline is not None and time.time() > deadline:
+      finished[name] = False
+      continue
+    print(f'[train_all] {name}: {s.steps} steps, workdir {s.workdir}', flush=True)
+    hooks = loop.grid_hooks(s) if stage == 'diffusion' else None
+    r = loop.run_stage(s, stage, resume=_RESUME.value or latest is not None, source=source,
+                       command=cli.command_line() + f'  # stage {name}', make_hooks=hooks,
+                       deadline=deadline, progress=_PROGRESS.value)
+    finished[name] = r.finished
+    if not r.finished:
+      break
+  if _EXPORT.value:
+    from cotdiff_jax.train import release
+    for name, stage, s in plan:
+      if finished.get(name):
+        out = os.path.join(_EXPORT.value, name)
+        m = release.export(train_cfg.stage_dirs(s, stage)[0], out, _EXPORT_DTYPE.value, 'ema')
+        print(f'[train_all] release {name}: step {m["steps"]}, {m["num_params"]} params -> {out}', flush=True)
+  todo = [n for n, _, _ in plan if not finished.get(n)]
+  print(f'[train_all] {time.time() - t0:.0f} s; finished: {[n for n in finished if finished[n]]}; '
+        + (f'to do (run again with --resume): {todo}' if todo else 'all stages done'), flush=True)
+
+
+if __name__ == '__main__':
+  app.run(main)

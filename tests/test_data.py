@@ -1,0 +1,46 @@
+"""Mixing keyframe chains of tasks from different families (other slot counts, chain lengths, banks)."""
+import numpy as np
+import pytest
+
+from cotdiff_jax import data as datalib
+
+
+def _chain(e, n, k, bank, v=1, h=4, w=8, l=6, ls=3, seed=0):
+  rng = np.random.default_rng(seed)
+  moved = np.zeros((e, n, k), bool)
+  moved[:, :, k - 1] = True                      # the last slot moves: its shape gives the symmetry
+  shape = np.zeros((e, k), np.int32)
+  shape[:, k - 1] = 1
+  return {
+      'frames': rng.integers(0, 255, (e, n + 1, v, h, w, 3), np.uint8),
+      'change_mask': rng.random((e, n, v, h, w)) < 0.5, 'action_valid': np.ones((e, n), bool),
+      'actions': rng.random((e, n, 6)).astype(np.float32), 'moved': moved,
+      'prompt_tokens': np.ones((e, l), np.int32), 'prompt_img_ref': np.zeros((e, l), np.int32),
+      'prompt_mask': np.ones((e, l), bool),
+      'bank_images': rng.integers(0, 255, (e, bank, v, h, w, 3), np.uint8), 'bank_mask': np.ones((e, bank), bool),
+      'sub_tokens': np.ones((e, n, ls), np.int32), 'sub_img_ref': np.zeros((e, n, ls), np.int32),
+      'sub_mask': np.ones((e, n, ls), bool), 'shape': shape, 'success': np.ones((e,), bool)}
+
+
+def test_concat_chains_pads_slots_steps_and_banks():
+  a, b = _chain(2, 3, 4, 5, seed=1), _chain(3, 5, 6, 7, seed=2)
+  out = datalib.concat_chains([a, b])
+  assert out['moved'].shape == (5, 5, 6) and out['frames'].shape[:2] == (5, 6)
+  assert out['bank_images'].shape[1] == 7 and out['actions'].shape == (5, 5, 6)
+  # a's episodes: its own data first, padding after (no valid step, no moved object, no bank entry)
+  np.testing.assert_array_equal(out['frames'][:2, :4], a['frames'])
+  np.testing.assert_array_equal(out['frames'][:2, 4:], np.repeat(a['frames'][:, -1:], 2, 1))
+  assert not out['action_valid'][:2, 3:].any() and out['action_valid'][2:].all()
+  assert not out['moved'][:2, :, 4:].any() and out['moved'][:2, :3, 3].all()
+  assert not out['bank_mask'][:2, 5:].any()
+  np.testing.assert_array_equal(out['frames'][2:], b['frames'])
+  sym = datalib.moved_symmetry(a)
+  np.testing.assert_array_equal(out['step_symmetry'][:2, :3], sym)
+
+
+def test_concat_chains_refuses_nothing_it_cannot_pad():
+  a = _chain(1, 3, 4, 5)
+  with pytest.raises(ValueError):
+    datalib.pad_steps(a, 2)
+  with pytest.raises(ValueError):
+    datalib.pad_bank(a, 4)
