@@ -87,6 +87,48 @@ def episode_rollout(env: envlib.TabletopEnv, key):
   return chain
 
 
+ORACLE_STAT_FIELDS = ('success', 'failure', 'sampling_failed', 'unsettled', 'action_valid', 'num_steps',
+                      'clipped')
+
+
+def oracle_stats(chains: dict) -> dict:
+  """Oracle outcome counts of rollout chains (numpy or device arrays with these fields, leading axis E):
+  every episode counts, failures tallied by reason; unsettled = keyframes taken while an object moved
+  faster than the settle speed."""
+  from envs.tabletop.tasks import base
+  a = {k: np.asarray(chains[k]) for k in ORACLE_STAT_FIELDS}
+  n = int(a['success'].shape[0])
+  keyframes = int(a['action_valid'].sum())
+  return {
+      'episodes': n, 'oracle_successes': int(a['success'].sum()),
+      'oracle_success_rate': float(a['success'].mean()) if n else 0.0,
+      'failures': {base.FAILURES[int(f)]: int((a['failure'] == f).sum()) for f in np.unique(a['failure']) if f},
+      'sampling_failed': int(a['sampling_failed'].sum()),
+      'unsettled_keyframes': int(a['unsettled'].sum()), 'keyframes': keyframes,
+      'unsettled_fraction': float(a['unsettled'].sum() / max(keyframes, 1)),
+      'clipped_actions': int(a['clipped'].sum()),
+      'mean_oracle_steps': float(a['num_steps'].mean()) if n else 0.0,
+  }
+
+
+def merge_oracle_stats(parts) -> dict:
+  """Sum of oracle_stats dicts (rates recomputed)."""
+  out = {'episodes': 0, 'oracle_successes': 0, 'failures': {}, 'sampling_failed': 0, 'unsettled_keyframes': 0,
+         'keyframes': 0, 'clipped_actions': 0, 'steps_total': 0.0}
+  for p in parts:
+    for k in ('episodes', 'oracle_successes', 'sampling_failed', 'unsettled_keyframes', 'keyframes',
+              'clipped_actions'):
+      out[k] += p[k]
+    out['steps_total'] += p['mean_oracle_steps'] * p['episodes']
+    for f, v in p['failures'].items():
+      out['failures'][f] = out['failures'].get(f, 0) + v
+  n = max(out['episodes'], 1)
+  out['oracle_success_rate'] = out['oracle_successes'] / n
+  out['unsettled_fraction'] = out['unsettled_keyframes'] / max(out['keyframes'], 1)
+  out['mean_oracle_steps'] = out.pop('steps_total') / n
+  return out
+
+
 def device_mesh() -> Mesh:
   return Mesh(np.array(jax.devices()), ('data',))
 

@@ -28,30 +28,15 @@ _OUT = flags.DEFINE_string('out', None, 'output directory (default: data/<task>_
 def summarize(data_dir: str, meta: dict) -> dict:
   import numpy as np
 
-  from envs import dataset
-  from envs.tabletop.tasks import base
-  keys = ('success', 'failure', 'sampling_failed', 'unsettled', 'action_valid', 'num_steps', 'clipped')
-  acc = {k: [] for k in keys}
+  from envs import dataset, rollout
+  acc = {k: [] for k in rollout.ORACLE_STAT_FIELDS}
   for i in range(-(-meta['episodes'] // meta['shard_size'])):
     with np.load(os.path.join(data_dir, dataset.shard_name(i)), allow_pickle=False) as z:
-      for k in keys:
+      for k in acc:
         acc[k].append(z[k])
-  a = {k: np.concatenate(v) for k, v in acc.items()}
-  n = int(a['success'].shape[0])
-  keyframes = int(a['action_valid'].sum())
-  tally = {base.FAILURES[int(f)]: int((a['failure'] == f).sum()) for f in np.unique(a['failure']) if f}
-  return {
-      'task': meta['task'], 'level': meta['level'], 'split': meta['split'], 'seed': meta['seed'],
-      'episodes': n, 'oracle_success_rate': float(a['success'].mean()),
-      'oracle_successes': int(a['success'].sum()),
-      'failures': tally,
-      'sampling_failed': int(a['sampling_failed'].sum()),
-      'unsettled_keyframes': int(a['unsettled'].sum()), 'keyframes': keyframes,
-      'unsettled_fraction': float(a['unsettled'].sum() / max(keyframes, 1)),
-      'clipped_actions': int(a['clipped'].sum()),
-      'mean_oracle_steps': float(a['num_steps'].mean()),
-      'env_hash': meta['env_hash'], 'benchmark_version': meta['benchmark_version'],
-  }
+  stats = rollout.oracle_stats({k: np.concatenate(v) for k, v in acc.items()})
+  return {'task': meta['task'], 'level': meta['level'], 'split': meta['split'], 'seed': meta['seed'],
+          **stats, 'env_hash': meta['env_hash'], 'benchmark_version': meta['benchmark_version']}
 
 
 def generate(cfg, out_dir: str, progress: bool = True) -> dict:

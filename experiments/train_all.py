@@ -69,6 +69,29 @@ def stage_config(c, name: str, steps: int | None):
   return name, s
 
 
+def write_oracle_stats(c, source) -> None:
+  """<workdir>/oracle_stats.json: the oracle outcomes of every training episode generated on device,
+  per task, merged with earlier runs of this workdir (per refresh, so a resumed run does not count twice)."""
+  stats = getattr(source, 'oracle_stats', None)
+  if not stats:
+    return
+  import json
+  from envs import rollout
+  path = os.path.join(c.workdir, 'oracle_stats.json')
+  old = json.load(open(path)).get('per_refresh', {}) if os.path.exists(path) else {}
+  per_refresh = {**old, **{str(r): v for r, v in stats.items()}}
+  tasks = sorted({t for v in per_refresh.values() for t in v})
+  merged = {t: rollout.merge_oracle_stats([v[t] for v in per_refresh.values() if t in v]) for t in tasks}
+  os.makedirs(c.workdir, exist_ok=True)
+  cli.write_json(path, {'split': 'train', 'level': c.data.level, 'seed': c.data.seed,
+                        'episodes_per_refresh': c.data.episodes_per_refresh, 'device': cli.device_description(),
+                        'commit': cli.git_commit(), 'per_task': merged, 'per_refresh': per_refresh})
+  for t in tasks:
+    m = merged[t]
+    print(f"[train_all] oracle {t}: {m['oracle_successes']}/{m['episodes']} ({100 * m['oracle_success_rate']:.1f}%), "
+          f"failures {m['failures']}, unsettled keyframes {m['unsettled_keyframes']}/{m['keyframes']}", flush=True)
+
+
 def main(argv):
   del argv
   t0 = time.time()
@@ -114,6 +137,7 @@ def main(argv):
         out = os.path.join(_EXPORT.value, name)
         m = release.export(train_cfg.stage_dirs(s, stage)[0], out, _EXPORT_DTYPE.value, 'ema')
         print(f'[train_all] release {name}: step {m["steps"]}, {m["num_params"]} params -> {out}', flush=True)
+  write_oracle_stats(c, source)
   todo = [n for n, _, _ in plan if not finished.get(n)]
   print(f'[train_all] {time.time() - t0:.0f} s; finished: {[n for n in finished if finished[n]]}; '
         + (f'to do (run again with --resume): {todo}' if todo else 'all stages done'), flush=True)

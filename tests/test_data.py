@@ -44,3 +44,19 @@ def test_concat_chains_refuses_nothing_it_cannot_pad():
     datalib.pad_steps(a, 2)
   with pytest.raises(ValueError):
     datalib.pad_bank(a, 4)
+
+
+def test_oracle_stats_count_every_episode_and_merge():
+  from envs import rollout
+  from envs.tabletop.tasks import base
+  code = base.FAILURE_INDEX['step_limit']
+  a = {'success': np.array([1, 0, 1], bool), 'failure': np.array([0, code, 0]),
+       'sampling_failed': np.array([0, 0, 1], bool), 'unsettled': np.eye(3, 4, dtype=bool),
+       'action_valid': np.ones((3, 4), bool), 'num_steps': np.array([2, 4, 3]),
+       'clipped': np.zeros((3, 4), bool)}
+  s = rollout.oracle_stats(a)
+  assert s['episodes'] == 3 and s['oracle_successes'] == 2 and s['failures'] == {'step_limit': 1}
+  assert s['sampling_failed'] == 1 and s['unsettled_keyframes'] == 3 and s['keyframes'] == 12
+  m = rollout.merge_oracle_stats([s, s])
+  assert m['episodes'] == 6 and m['failures'] == {'step_limit': 2}
+  assert m['oracle_success_rate'] == s['oracle_success_rate'] and m['mean_oracle_steps'] == 3.0

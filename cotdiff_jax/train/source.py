@@ -60,6 +60,7 @@ class OnDeviceSource(_Source):
     self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
     self._rollout = rollout
     self._fns, self._exe = {}, None
+    self.oracle_stats: dict[int, dict] = {}
     for t in self.tasks:
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
@@ -80,6 +81,8 @@ class OnDeviceSource(_Source):
                                           self.episodes) for t in self.tasks}
     exe = self._executables(keys)
     parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
+    # Oracle outcomes of every episode generated, per refresh (a resumed run overwrites, not adds).
+    self.oracle_stats[refresh] = {t: self._rollout.oracle_stats(p) for t, p in zip(self.tasks, parts)}
     out = datalib.concat_chains(parts)
     if not bool(jnp.any(out['success'])):
       raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '
