@@ -2,6 +2,7 @@
 closed-loop evaluation -> a small report with a subgoal-chain figure.
 
   python -m experiments.quickstart [--out quickstart] [--steps 300] [--episodes 64] [--eval_episodes 16]
+  python -m experiments.quickstart --small   # CI check (~3 min): data -> policy -> oracle_subgoal only
 
 It calls the same library functions as the individual commands (printed as it goes), in one process so
 compiled functions are shared. Writes everything under --out:
@@ -24,6 +25,8 @@ _OUT = flags.DEFINE_string('out', 'quickstart', 'output directory')
 _STEPS = flags.DEFINE_integer('steps', None, 'training steps per stage (default: the tiny preset)')
 _EPISODES = flags.DEFINE_integer('episodes', 64, 'training episodes')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 16, 'closed-loop evaluation episodes per method')
+_SMALL = flags.DEFINE_bool('small', False, 'only what the policy-learning check needs: train data, the '
+                           'policy and the oracle_subgoal evaluation (tests/test_quickstart.py)')
 _TASK = 'rearrange'
 
 
@@ -147,6 +150,8 @@ def main(argv):
   probe = train_cfg.get_config('tiny')
   h, w = probe.model.height, probe.model.width
   train_dir = make_data(out, 'train', _EPISODES.value, 0, h, w)
+  if _SMALL.value:
+    return small(out, train_dir, t_start)
   eval_dir = make_data(out, 'eval', 16, 0, h, w)
   c = train_config(out, train_dir, _STEPS.value)
   results = {'steps_per_stage': c.steps, 'train_episodes': _EPISODES.value}
@@ -167,15 +172,7 @@ def main(argv):
   evals = {}
   for method in ('oracle_subgoal', 'cotdiff', 'abstract'):
     r, arrays = run_eval(out, c, method, _EVAL_EPISODES.value)
-    fam = r['summary']['families']['overall']
-    evals[method] = {'success': fam['mean'], 'wilson_low': fam['wilson_low'], 'wilson_high': fam['wilson_high'],
-                     'episodes': fam['episodes'], 'clipped_fraction': fam['clipped_fraction'],
-                     'reach_error': fam['reach_error'], 'failures': r['failures'],
-                     'plan_step_seconds': r['plan_step_seconds']}
-    if 'num_dragged' in arrays:
-      one = arrays['num_dragged'] == 1
-      evals[method]['one_object_episodes'] = int(one.sum())
-      evals[method]['one_object_success'] = float(arrays['success'][one].mean()) if one.any() else None
+    evals[method] = _eval_summary(r, arrays)
     if method == 'cotdiff':
       chain_png(os.path.join(out, 'subgoal_chain.png'), arrays)
   results['eval'] = evals
@@ -185,6 +182,35 @@ def main(argv):
   write_report(out, results)
   _say(f'done in {results["wall_seconds"] / 60:.1f} min. Read {out}/report.md')
   print(open(os.path.join(out, 'report.md')).read())
+
+
+def _eval_summary(r: dict, arrays: dict) -> dict:
+  fam = r['summary']['families']['overall']
+  e = {'success': fam['mean'], 'wilson_low': fam['wilson_low'], 'wilson_high': fam['wilson_high'],
+       'episodes': fam['episodes'], 'clipped_fraction': fam['clipped_fraction'],
+       'reach_error': fam['reach_error'], 'failures': r['failures'], 'plan_step_seconds': r['plan_step_seconds']}
+  if 'num_dragged' in arrays:
+    one = arrays['num_dragged'] == 1
+    e['one_object_episodes'] = int(one.sum())
+    e['one_object_success'] = float(arrays['success'][one].mean()) if one.any() else None
+  return e
+
+
+def small(out: str, train_dir: str, t_start: float):
+  """The policy half of the learning check: F trained on oracle data, evaluated with true subgoals."""
+  from cotdiff_jax.train import loop
+  from experiments import cli
+  c = train_config(out, train_dir, _STEPS.value)
+  results = {'small': True, 'steps_per_stage': c.steps, 'train_episodes': _EPISODES.value}
+  _say(f'python -m experiments.train_policy --config.workdir={c.workdir} --config.data.source=dataset')
+  results['policy_summary'] = loop.run_stage(c, 'policy', command='experiments.quickstart --small').summary
+  r, arrays = run_eval(out, c, 'oracle_subgoal', _EVAL_EPISODES.value)
+  results['eval'] = {'oracle_subgoal': _eval_summary(r, arrays)}
+  results['wall_seconds'] = time.time() - t_start
+  cli.write_json(os.path.join(out, 'quickstart.json'), results)
+  e = results['eval']['oracle_subgoal']
+  _say(f'done in {results["wall_seconds"] / 60:.1f} min: oracle_subgoal success {e["success"]:.2f}, '
+       f'one-object {e["one_object_success"]} of {e["one_object_episodes"]}. {out}/quickstart.json')
 
 
 def write_report(out: str, r: dict):

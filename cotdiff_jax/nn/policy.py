@@ -69,12 +69,15 @@ class ActionHead(nn.Module):
   bins_yaw: int
   hidden: int
   dtype: jnp.dtype = jnp.float32
+  xy: bool = True   # False: yaw logits only (xy come from elsewhere; no parameters without gradients)
 
   @nn.compact
   def __call__(self, feat):
     x = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(feat)))
     sizes = {'x0': self.bins_x, 'y0': self.bins_y, 'yaw0': self.bins_yaw,
              'x1': self.bins_x, 'y1': self.bins_y, 'yaw1': self.bins_yaw}
+    if not self.xy:
+      sizes = {k: n for k, n in sizes.items() if k.startswith('yaw')}
     return {k: nn.Dense(n, dtype=self.dtype, name=k)(x).astype(jnp.float32) for k, n in sizes.items()}
 
 
@@ -102,6 +105,10 @@ class GoalPolicy(nn.Module):
   bins_y: int
   bins_yaw: int
   dtype: jnp.dtype = jnp.float32
+  # > 0: pick and place xy come from a full-resolution heatmap of the top view (index heatmap_view) with
+  # this many conv channels, instead of the flattened features (see TopHeatmap). 0 = off.
+  heatmap_width: int = 0
+  heatmap_view: int = 0
 
   @nn.compact
   def __call__(self, obs, subgoal):
@@ -113,7 +120,45 @@ class GoalPolicy(nn.Module):
     f = ConvTorso(tuple(self.conv_widths), self.conv_out, self.dtype)(x).reshape(b, -1)
     f = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(f))
     f = f + layers.Mlp(self.hidden, self.hidden, self.dtype)(nn.LayerNorm(dtype=self.dtype)(f))
-    return ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype)(f)
+    out = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype,
+                     xy=not self.heatmap_width)(f)
+    if self.heatmap_width:
+      top = x.reshape(b, v, hh, ww, 6)[:, self.heatmap_view]
+      out.update(TopHeatmap(self.heatmap_width, self.bins_x, self.bins_y, self.dtype)(top))
+    return out
+
+
+class TopHeatmap(nn.Module):
+  """Pick / place xy logits from a stride-1 conv heatmap of the top view, [B, H, W, 6] -> logits dict.
+
+  Why: a flattened-feature head must learn each image position separately and, from a few thousand
+  transitions, memorises them (tiny preset: train error ~1 cm, held-out error ~0.3 m, i.e. chance).
+  Where an object vanishes (pick) or appears (place) is a local, translation-equivariant question, so a
+  fully convolutional map generalises across positions. The top view is orthographic with rows along
+  x and columns along y (docs/architecture.md), so the map, resized to bins_x x bins_y, is the joint
+  distribution over (x bin, y bin); x and y logits are its log-marginals (logsumexp over the other axis).
+  """
+  width: int
+  bins_x: int
+  bins_y: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    chex.assert_rank(x, 4)
+    h = jnp.concatenate([x, x[..., 3:] - x[..., :3]], -1)   # the change is what both maps look for
+    for _ in range(3):
+      h = nn.gelu(nn.Conv(self.width, (3, 3), dtype=self.dtype)(h))
+    h = nn.Conv(2, (1, 1), dtype=self.dtype)(h).astype(jnp.float32)
+    b = h.shape[0]
+    # Half-pixel-centred resize: bin k of n over the workspace has its centre where pixel row/col k of an
+    # n-pixel image would, so the bins follow docs/architecture.md's pixel convention at any size.
+    h = jax.image.resize(h, (b, self.bins_x, self.bins_y, 2), 'linear')
+    out = {}
+    for i, (kx, ky) in enumerate((('x0', 'y0'), ('x1', 'y1'))):
+      out[kx] = jax.nn.logsumexp(h[..., i], axis=2)
+      out[ky] = jax.nn.logsumexp(h[..., i], axis=1)
+    return out
 
 
 def policy_loss(logits, action, symmetry_order, layout, weight=None):

@@ -46,6 +46,8 @@ def _base() -> ml_collections.ConfigDict:
   ))
   c.policy = ml_collections.ConfigDict(dict(
       conv_widths=(32, 64, 64, 64), conv_out=16, hidden=256, bins_x=50, bins_y=100, bins_yaw=36))
+  # policy.heatmap_width (optional key; absent = 0, so gpu configs and their checkpoints stay as they
+  # were): > 0 takes pick/place xy from a stride-1 top-view heatmap of this width (nn/policy.TopHeatmap).
   c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3))
   return c
 
@@ -65,7 +67,11 @@ def model_config(preset: str = 'gpu') -> ml_collections.ConfigDict:
     c.mask_head.hidden = 32
     c.unet.update(base=16, mults=(1, 2), num_res=1, attn_levels=(1,), heads=2, stem=2)
     c.diffusion.update(num_steps=100, sample_steps=8)
-    c.policy.update(conv_widths=(16, 32, 32), conv_out=8, hidden=64)
+    # Heatmap pick/place head with one bin per pixel: the flattened head memorises the quickstart's
+    # ~150 transitions (held-out pick error ~0.4 m, 0% oracle_subgoal success); this one reaches
+    # ~80% one-object oracle_subgoal success from the same data and steps (docs/training.md).
+    c.policy.update(conv_widths=(16, 32, 32), conv_out=8, hidden=64, bins_x=32, bins_y=64)
+    c.policy.heatmap_width = 16
     c.abstract.update(vision_depth=1, prompt_depth=1, fusion_depth=1)
   validate_model_config(c)
   return c
@@ -149,5 +155,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
   for f, lo, hi in (('bins_x', 2, 512), ('bins_y', 2, 512), ('bins_yaw', 4, 360)):
     if not lo <= pol[f] <= hi:
       bad(f'policy.{f}', pol[f], f'[{lo}, {hi}]')
+  if not 0 <= pol.get('heatmap_width', 0) <= 256:
+    bad('policy.heatmap_width', pol.heatmap_width, '[0, 256] (0 = off)')
+  if pol.get('heatmap_width', 0) and 'top' not in views:
+    bad('policy.heatmap_width', pol.heatmap_width, "0 unless 'top' is among the views")
   if c.height % 2 ** len(pol.conv_widths) or c.width % 2 ** len(pol.conv_widths):
     bad('policy.conv_widths', tuple(pol.conv_widths), 'as many stride-2 convs as the image size allows')
