@@ -98,9 +98,10 @@ def test_shapes_and_dtypes(setup, outputs):
   assert out['prompt_tokens'].shape == (B, L, d)
   assert out['mask'].shape == (B, 2, 4, 8) and out['mask'].dtype == jnp.float32
   assert out['unet'].shape == (B, 2, 16, 32, 3) and out['unet'].dtype == jnp.float32
+  bx, by = m.cfg.policy.bins_x, m.cfg.policy.bins_y
   for head in ('policy', 'abstract'):
     assert {k: v.shape for k, v in out[head].items()} == {
-        'x0': (B, 50), 'y0': (B, 100), 'yaw0': (B, 36), 'x1': (B, 50), 'y1': (B, 100), 'yaw1': (B, 36)}
+        'x0': (B, bx), 'y0': (B, by), 'yaw0': (B, 36), 'x1': (B, bx), 'y1': (B, by), 'yaw1': (B, 36)}
   act = m.decode(out['policy'])
   assert act.shape == (B, 6) and act.dtype == jnp.float32
   assert np.all((act[:, 0] >= 0.25) & (act[:, 0] <= 0.75) & (act[:, 1] >= -0.5) & (act[:, 1] <= 0.5))
@@ -240,8 +241,9 @@ def test_policy_yaw_symmetry_and_decode(setup):
   logits = {k: 50.0 * jax.nn.one_hot(policy.to_bin(action[:, i], *layout[k]), layout[k][2])
             for i, k in enumerate(policy.ACTION_KEYS)}
   dec = m.decode(logits)
-  assert np.all(np.abs(np.asarray(dec - action)[:, [0, 3]]) <= 0.5 * 0.5 / 50 + 1e-6)
-  assert np.all(np.abs(np.asarray(dec - action)[:, [1, 4]]) <= 0.5 * 1.0 / 100 + 1e-6)
+  bx, by = layout['x0'][2], layout['y0'][2]
+  assert np.all(np.abs(np.asarray(dec - action)[:, [0, 3]]) <= 0.5 * 0.5 / bx + 1e-6)
+  assert np.all(np.abs(np.asarray(dec - action)[:, [1, 4]]) <= 0.5 * 1.0 / by + 1e-6)
   sym = jnp.array([4, 1, 0])
   # Symmetric targets: for order 4 a quarter-turn-shifted action is the same target; order 1 it is not.
   ce = jax.jit(lambda a: jax.vmap(lambda a1, s1, l1: m.policy_loss(

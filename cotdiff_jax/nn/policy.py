@@ -69,12 +69,15 @@ class ActionHead(nn.Module):
   bins_yaw: int
   hidden: int
   dtype: jnp.dtype = jnp.float32
+  xy: bool = True   # False: yaw logits only (xy come from elsewhere; no parameters without gradients)
 
   @nn.compact
   def __call__(self, feat):
     x = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(feat)))
     sizes = {'x0': self.bins_x, 'y0': self.bins_y, 'yaw0': self.bins_yaw,
              'x1': self.bins_x, 'y1': self.bins_y, 'yaw1': self.bins_yaw}
+    if not self.xy:
+      sizes = {k: n for k, n in sizes.items() if k.startswith('yaw')}
     return {k: nn.Dense(n, dtype=self.dtype, name=k)(x).astype(jnp.float32) for k, n in sizes.items()}
 
 
@@ -117,7 +120,8 @@ class GoalPolicy(nn.Module):
     f = ConvTorso(tuple(self.conv_widths), self.conv_out, self.dtype)(x).reshape(b, -1)
     f = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype)(f))
     f = f + layers.Mlp(self.hidden, self.hidden, self.dtype)(nn.LayerNorm(dtype=self.dtype)(f))
-    out = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype)(f)
+    out = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype,
+                     xy=not self.heatmap_width)(f)
     if self.heatmap_width:
       top = x.reshape(b, v, hh, ww, 6)[:, self.heatmap_view]
       out.update(TopHeatmap(self.heatmap_width, self.bins_x, self.bins_y, self.dtype)(top))

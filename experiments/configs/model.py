@@ -45,8 +45,8 @@ def _base() -> ml_collections.ConfigDict:
       sample_steps=15, eta=0.0, clip_x0=True,
   ))
   # policy.heatmap_width > 0 takes pick/place xy from a stride-1 top-view heatmap of this width
-  # (nn/policy.TopHeatmap; one bin per top-view pixel), 0 from the flattened features. An absent key
-  # (configs saved before it existed) means 0.
+  # (nn/policy.TopHeatmap; one bin per top-view pixel), 0 from the flattened features (which memorise
+  # positions: docs/training.md). An absent key (configs saved before it existed) means 0.
   c.policy = ml_collections.ConfigDict(dict(
       conv_widths=(32, 64, 64, 64), conv_out=16, hidden=256, bins_x=64, bins_y=128, bins_yaw=36,
       heatmap_width=32))
