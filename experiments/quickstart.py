@@ -89,11 +89,11 @@ def mask_iou_check(c, eval_dir: str) -> dict:
       continue
     prompt = models_lib.Prompt.from_batch(ch)
     pred = np.asarray(pred_fn(params, ch['frames'][:, 0], ch['frames'][:, i], prompt))
-    truth = np.asarray(vision.pool_mask(jnp.asarray(ch['change_mask'][:, i]), patch)) > 0.5
+    truth = np.asarray(vision.patch_change_target(jnp.asarray(ch['change_mask'][:, i]), patch)) > 0.5
     if i:
       last = jax.vmap(rollout.change_mask)(ch['frame_ids'][:, i], ch['frame_ids'][:, i + 1],
                                            ch['moved'][:, i - 1])
-      same = np.asarray(vision.pool_mask(last, patch)) > 0.5
+      same = np.asarray(vision.patch_change_target(last, patch)) > 0.5
     else:
       same = np.zeros_like(truth)
     for name, p in (('stage1', pred), ('all_zero', np.zeros_like(truth)), ('same_as_last', same)):

@@ -264,6 +264,11 @@ def test_pool_mask_and_mask_loss():
   assert float(pooled[0, 0].sum()) == 0.0
   good = jnp.where(pooled > 0, 5.0, -5.0)
   assert float(losses.mask_loss(good, pm, 4)[0]) < float(losses.mask_loss(-good, pm, 4)[0])
+  assert float(losses.mask_loss(good, pm, 4)[1]['mask_iou']) == 1.0
+  # A patch with 1/8 of its pixels changed is a target; one with a single pixel (1/16) is not.
+  few = jnp.zeros((1, 1, 4, 4), bool).at[0, 0, 0, :2].set(True)
+  assert float(vision.patch_change_target(few, 4)[0, 0, 0, 0]) == 1.0
+  assert float(vision.patch_change_target(few.at[0, 0, 0, 1].set(False), 4).sum()) == 0.0
 
 
 def test_config_validation_names_field():

@@ -20,11 +20,9 @@ from cotdiff_jax.nn import layers, vision
 
 
 def mask_loss(logits, change_mask, patch: int, weight=None):
-  """Soft-target BCE of D's logits [B, V, h, w] against pooled pixel change masks bool [B, V, H, W].
-
-  The target of a patch is its fraction of changed pixels (vision.pool_mask). Returns (loss, metrics).
-  """
-  target = vision.pool_mask(change_mask, patch)
+  """BCE of D's logits [B, V, h, w] against the patch targets of pixel change masks bool [B, V, H, W]
+  (vision.patch_change_target), and the patch IoU of logits > 0. Returns (loss, metrics)."""
+  target = vision.patch_change_target(change_mask, patch)
   bce = optax.sigmoid_binary_cross_entropy(logits, target).mean(axis=(1, 2, 3))
   w = jnp.ones_like(bce) if weight is None else weight.astype(jnp.float32)
   loss = (bce * w).sum() / jnp.maximum(w.sum(), 1.0)

@@ -1,7 +1,7 @@
 """D: the mask predictor (stage-1 pretext task, paper Sec. 3.2).
 
 z_align [B, Nv, D] (one token per patch of x_i, V's (view, row, col) order) -> logits f32 [B, V, h, w] of
-"this patch changes between x_i and x_{i+1}". Targets come from `vision.pool_mask` of the keyframe
+"this patch changes between x_i and x_{i+1}". Targets come from `vision.patch_change_target` of the keyframe
 chain's change_mask; `diffusion.losses.mask_loss` is the loss.
 """
 from __future__ import annotations

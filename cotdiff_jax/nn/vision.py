@@ -51,8 +51,20 @@ def patch_grid(height: int, width: int, patch: int) -> tuple[int, int]:
   return height // patch, width // patch
 
 
+# A patch counts as changed when at least this fraction of its pixels changed. Why not "half": objects
+# are small against a patch (a 0.10 m block is ~6x6 pixels at 32x64, ~13x13 at 64x128), so almost no
+# patch is half covered and a majority rule makes the target, and every IoU, empty.
+PATCH_CHANGE_FRACTION = 0.125
+
+
 def pool_mask(pixel_mask, patch: int):
   """Fraction of changed pixels per patch: bool [..., V, H, W] -> f32 [..., V, H/patch, W/patch]."""
   *lead, hh, ww = pixel_mask.shape
   m = pixel_mask.astype(jnp.float32).reshape(*lead, hh // patch, patch, ww // patch, patch)
   return m.mean(axis=(-3, -1))
+
+
+def patch_change_target(pixel_mask, patch: int):
+  """D's target: f32 {0, 1} [..., V, H/patch, W/patch], 1 where a patch has at least
+  PATCH_CHANGE_FRACTION of its pixels changed."""
+  return (pool_mask(pixel_mask, patch) >= PATCH_CHANGE_FRACTION).astype(jnp.float32)

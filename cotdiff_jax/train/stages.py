@@ -1,7 +1,7 @@
 """Per-stage parameter trees, trainable masks and loss functions (paper Sec. 3.2-3.3).
 
   'align'     stage 1: S (vision V, prompt encoder, alignment) and D trained on mask prediction:
-              soft BCE + dice on the patch-pooled change masks; mask IoU reported. E untouched.
+              BCE + dice on the patch change targets (vision.patch_change_target); mask IoU reported.
   'diffusion' stage 2: E trained with Eq. 2's forward and backward terms (each switchable), S loaded
               from stage 1 and frozen or fine-tuned.
   'policy'    F: (x_i, x_{i+1}) -> oracle primitive, or the abstract baseline (prompt, x_i) -> primitive.
@@ -78,7 +78,7 @@ def make_align_loss(models, bce_weight: float = 1.0, dice_weight: float = 1.0):
     logits = models.mask_logits(params, z).astype(jnp.float32)
     chex.assert_rank(logits, 4)
     bce, m = losses.mask_loss(logits, batch['change_mask'], patch)
-    dice = dice_loss(logits, vision.pool_mask(batch['change_mask'], patch)).mean()
+    dice = dice_loss(logits, vision.patch_change_target(batch['change_mask'], patch)).mean()
     loss = bce_weight * bce + dice_weight * dice
     return loss, {'mask_bce': bce, 'mask_dice': dice, 'mask_iou': m['mask_iou']}
   return loss_fn
