@@ -1,0 +1,5 @@
+# sourced by every device call: wheels of the packages the GPU image lacks, compile cache in the tree
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whlgpu/*.whl || exit 1
+export PYTHONPATH=/tmp/site:$PWD
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
+export XLA_PYTHON_CLIENT_MEM_FRACTION=0.85
