@@ -37,7 +37,7 @@ from flax import struct
 
 from cotdiff_jax.diffusion import guidance, samplers, schedules
 from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, unet, vision
-from envs.tabletop import assets
+from envs.tabletop import assets, prompts
 
 
 @struct.dataclass
@@ -53,6 +53,16 @@ class Prompt:
     """From a dict with prompt_tokens / prompt_img_ref / prompt_mask / bank_images / bank_mask."""
     return cls(tokens=batch[prefix + 'tokens'], img_ref=batch[prefix + 'img_ref'],
                mask=batch[prefix + 'mask'], bank_images=batch['bank_images'], bank_mask=batch['bank_mask'])
+
+
+def pad_prompt(tokens, img_ref, mask, length: int):
+  """A sub-prompt [.., Ls] padded to the planner's prompt length [.., L]."""
+  pad = length - tokens.shape[-1]
+  if pad < 0:
+    raise ValueError(f'sub-prompt of {tokens.shape[-1]} tokens exceeds the prompt length {length}')
+  widths = [(0, 0)] * (tokens.ndim - 1) + [(0, pad)]
+  return (jnp.pad(tokens, widths, constant_values=prompts.PAD), jnp.pad(img_ref, widths, constant_values=-1),
+          jnp.pad(mask, widths, constant_values=False))
 
 
 @struct.dataclass

@@ -33,7 +33,6 @@ import numpy as np
 from cotdiff_jax import models as models_lib
 from cotdiff_jax.diffusion import guidance, samplers
 from envs import rollout
-from envs.tabletop import prompts
 
 METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'oracle_subgoal')
 GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt')
@@ -88,16 +87,6 @@ def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: Plann
   x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), xi.shape[1:], jnp.float32))(keys)
   return samplers.ddim_sample(model_fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), s.steps,
                               s.eta, models.cfg.diffusion.prediction, models.cfg.diffusion.clip_x0)
-
-
-def pad_prompt(tokens, img_ref, mask, length: int):
-  """A sub-prompt [.., Ls] padded to the planner's prompt length [.., L]."""
-  pad = length - tokens.shape[-1]
-  if pad < 0:
-    raise ValueError(f'sub-prompt of {tokens.shape[-1]} tokens exceeds the prompt length {length}')
-  widths = [(0, 0)] * (tokens.ndim - 1) + [(0, pad)]
-  return (jnp.pad(tokens, widths, constant_values=prompts.PAD), jnp.pad(img_ref, widths, constant_values=-1),
-          jnp.pad(mask, widths, constant_values=False))
 
 
 def episode_prompt(states, tokens=None, img_ref=None, mask=None) -> models_lib.Prompt:
@@ -174,7 +163,7 @@ class ClosedLoop:
         obj = jax.vmap(env.obj_state)(states)
         sub = jax.vmap(lambda sp, o, pr: env.task.subprompt(sp, o, pr, env.cfg.subprompt_len))(
             states.spec, obj, states.progress)
-        prompt = episode_prompt(states, *pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
+        prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:
         prompt = episode_prompt(states)
       gen = sample_subgoal(m, params['planner'], x0, obs, prompt, keys, self.settings,

@@ -160,10 +160,7 @@ def main(argv):
          f'--config.workdir={c.workdir} --config.data.source=dataset --config.steps={c.steps}')
     r = loop.run_stage(c, stage, command=f'experiments.quickstart ({stage})')
     results[f'{stage}_summary'] = r.summary
-  ca = c.copy_and_resolve_references()
-  ca.policy.head = 'abstract'
-  ca.ckpt.dir = os.path.join(c.workdir, 'abstract', 'ckpt')
-  ca.log_dir = os.path.join(c.workdir, 'abstract', 'logs')
+  _, ca = train_cfg.pipeline_stage(c, 'abstract')
   _say(f'python -m experiments.train_policy --config.policy.head=abstract --config.ckpt.dir={ca.ckpt.dir}')
   results['abstract_summary'] = loop.run_stage(ca, 'policy', command='experiments.quickstart (abstract)').summary
 

@@ -20,12 +20,12 @@ import time
 from absl import app, flags
 
 from experiments import cli
+from experiments.configs import train as train_cfg
 
-ALL_STAGES = ('policy', 'align', 'diffusion', 'abstract', 'susie', 'susie_subprompt')
 
 _CONFIG = cli.define_config('train')
 _STAGES = flags.DEFINE_list('stages', ['policy', 'align', 'diffusion', 'abstract'],
-                            f'stages in order, of {ALL_STAGES}')
+                            f'stages in order, of {train_cfg.PIPELINE_STAGES}')
 _STAGE_STEPS = flags.DEFINE_string('stage_steps', '', "per-stage steps, e.g. 'policy=3000,diffusion=6000' "
                                    '(default: config.steps for each)')
 _MINUTES = flags.DEFINE_float('minutes', 0.0, 'wall-clock budget of the command (0 = none)')
@@ -39,34 +39,13 @@ def parse_stage_steps(spec: str, stages) -> dict:
   out = {}
   for part in filter(None, (p.strip() for p in spec.split(','))):
     name, _, value = part.partition('=')
-    if name not in ALL_STAGES or not value.isdigit() or int(value) < 1:
-      raise ValueError(f"--stage_steps: {part!r} is invalid; allowed: <stage>=<steps >= 1>, stage in {ALL_STAGES}")
+    if name not in train_cfg.PIPELINE_STAGES or not value.isdigit() or int(value) < 1:
+      raise ValueError(f"--stage_steps: {part!r} is invalid; allowed: <stage>=<steps >= 1>, stage in {train_cfg.PIPELINE_STAGES}")
     out[name] = int(value)
-  unknown = [s for s in stages if s not in ALL_STAGES]
+  unknown = [s for s in stages if s not in train_cfg.PIPELINE_STAGES]
   if unknown:
-    raise ValueError(f'--stages: {unknown} unknown; allowed: {ALL_STAGES}')
+    raise ValueError(f'--stages: {unknown} unknown; allowed: {train_cfg.PIPELINE_STAGES}')
   return out
-
-
-def stage_config(c, name: str, steps: int | None):
-  """(loop stage, config) of a pipeline stage; 'abstract' is the policy stage with the abstract head,
-  'susie' / 'susie_subprompt' the diffusion stage of that variant, each in <workdir>/<name>."""
-  s = c.copy_and_resolve_references()
-  if steps:
-    s.steps = steps
-    s.optim.total_steps = steps
-  if name in ('abstract', 'susie', 'susie_subprompt'):
-    s.ckpt.dir = os.path.join(c.workdir, name, 'ckpt')
-    s.log_dir = os.path.join(c.workdir, name, 'logs')
-  if name == 'abstract':
-    s.policy.head = 'abstract'
-    return 'policy', s
-  if name in ('susie', 'susie_subprompt'):
-    s.diffusion.variant = name
-    return 'diffusion', s
-  if name == 'policy':
-    s.policy.head = 'policy'
-  return name, s
 
 
 def write_oracle_stats(c, source) -> None:
@@ -100,8 +79,7 @@ def main(argv):
   sharding.maybe_initialize_distributed()
   c = _CONFIG.value
   steps = parse_stage_steps(_STAGE_STEPS.value, _STAGES.value)
-  from experiments.configs import train as train_cfg
-  plan = [(name, *stage_config(c, name, steps.get(name))) for name in _STAGES.value]
+  plan = [(name, *train_cfg.pipeline_stage(c, name, steps.get(name))) for name in _STAGES.value]
   for name, stage, s in plan:
     train_cfg.validate(s, stage)
   from cotdiff_jax.train import checkpoint, loop, source as source_lib

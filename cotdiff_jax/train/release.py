@@ -54,6 +54,14 @@ def sha256_file(path: str) -> str:
   return h.hexdigest()
 
 
+# Manifest key -> the checkpoint metadata key it copies (export writes them, evaluation reads them back).
+MANIFEST_FROM_META = {
+    'stage': 'stage', 'config': 'train_config', 'model_config': 'model_config', 'env_config': 'env_config',
+    'env_hash': 'env_config_hash', 'command': 'command', 'steps': 'step', 'commit': 'git_commit',
+    'policy_head': 'policy_head', 'global_batch': 'global_batch', 'tasks': 'tasks', 'saved_at': 'saved_at',
+    'devices': 'devices'}
+
+
 def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'ema',
            step: int | None = None) -> dict:
   """Writes the release; returns its manifest."""
@@ -74,16 +82,12 @@ def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'e
   with open(tmp, 'wb') as f:
     np.savez(f, **arrays)
   os.replace(tmp, os.path.join(out_dir, PARAMS_FILE))
-  manifest = dict(
-      format=FORMAT, format_version=1, stage=meta.get('stage'), which=which, dtype=dtype,
-      config=meta.get('train_config'), model_config=meta.get('model_config'),
-      env_config=meta.get('env_config'), env_hash=meta.get('env_config_hash'),
-      command=meta.get('command'), steps=meta.get('step'), commit=meta.get('git_commit'),
+  manifest = {m: meta.get(k) for m, k in MANIFEST_FROM_META.items()}
+  manifest.update(
+      format=FORMAT, format_version=1, which=which, dtype=dtype,
       export_commit=checkpoint.git_commit(), checkpoint=os.path.abspath(ckpt_dir),
       params_file=PARAMS_FILE, sha256=sha256_file(os.path.join(out_dir, PARAMS_FILE)),
-      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())),
-      policy_head=meta.get('policy_head'), global_batch=meta.get('global_batch'),
-      tasks=meta.get('tasks'), saved_at=meta.get('saved_at'), devices=meta.get('devices'))
+      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())))
   with open(os.path.join(out_dir, MANIFEST), 'w') as f:
     json.dump(manifest, f, indent=1, sort_keys=True)
   return manifest
@@ -95,13 +99,8 @@ def is_release(path: str) -> bool:
 
 def meta_of_manifest(manifest: dict) -> dict:
   """A release manifest in the shape of a checkpoint's metadata (what evaluation reads)."""
-  return dict(stage=manifest.get('stage'), step=manifest.get('steps'), model_config=manifest.get('model_config'),
-              env_config=manifest.get('env_config'), env_config_hash=manifest.get('env_hash'),
-              train_config=manifest.get('config'), git_commit=manifest.get('commit'),
-              command=manifest.get('command'), policy_head=manifest.get('policy_head'),
-              global_batch=manifest.get('global_batch'), tasks=manifest.get('tasks'),
-              saved_at=manifest.get('saved_at'), release_sha256=manifest.get('sha256'),
-              release_dtype=manifest.get('dtype'))
+  meta = {k: manifest.get(m) for m, k in MANIFEST_FROM_META.items()}
+  return dict(meta, release_sha256=manifest.get('sha256'), release_dtype=manifest.get('dtype'))
 
 
 def load_release(out_dir: str, as_float32: bool = True):

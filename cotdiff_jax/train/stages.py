@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from cotdiff_jax.diffusion import guidance, losses, schedules as sch
-from cotdiff_jax.models import Prompt
+from cotdiff_jax.models import Prompt, pad_prompt
 from cotdiff_jax.nn import layers, vision
 
 # The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them.
@@ -89,7 +89,6 @@ def step_prompt(batch: dict, subprompt: bool) -> Prompt:
   prompt length."""
   if not subprompt:
     return Prompt.from_batch(batch)
-  from cotdiff_jax.planner import pad_prompt
   tokens, img_ref, mask = pad_prompt(batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
                                      batch['prompt_tokens'].shape[-1])
   return Prompt(tokens=tokens, img_ref=img_ref, mask=mask, bank_images=batch['bank_images'],

@@ -96,6 +96,34 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   return c
 
 
+# experiments.train_all's stages: the three loop stages plus the baselines trained by the same loop.
+PIPELINE_STAGES = ('policy', 'align', 'diffusion', 'abstract', 'susie', 'susie_subprompt')
+
+
+def pipeline_stage(c, name: str, steps: int | None = None):
+  """(loop stage, config) of a pipeline stage: 'abstract' is the policy stage with the abstract head,
+  'susie' / 'susie_subprompt' the diffusion stage of that variant, each in <workdir>/<name>; steps (if
+  given) sets the stage's step count and its schedule."""
+  if name not in PIPELINE_STAGES:
+    raise ValueError(f'pipeline stage must be one of {PIPELINE_STAGES}, got {name!r}')
+  s = c.copy_and_resolve_references()
+  if steps:
+    s.steps = steps
+    s.optim.total_steps = steps
+  if name in ('abstract', 'susie', 'susie_subprompt'):
+    s.ckpt.dir = os.path.join(c.workdir, name, 'ckpt')
+    s.log_dir = os.path.join(c.workdir, name, 'logs')
+  if name == 'abstract':
+    s.policy.head = 'abstract'
+    return 'policy', s
+  if name in ('susie', 'susie_subprompt'):
+    s.diffusion.variant = name
+    return 'diffusion', s
+  if name == 'policy':
+    s.policy.head = 'policy'
+  return name, s
+
+
 def stage_dirs(c, stage: str) -> tuple[str, str]:
   """(checkpoint dir, log dir) of a stage."""
   root = os.path.join(c.workdir, stage)
