@@ -78,7 +78,10 @@ def main(argv):
   import jax
   n = _MATMUL.value or (8192 if jax.default_backend() == 'gpu' else 1024)
   peak = peak_flops(n)
+  print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s', flush=True)
   rows = []
+  out = dict(device=cli.device_description(), preset=c.preset, peak_flops=peak, peak_matmul=n,
+             commit=cli.git_commit(), command=cli.command_line(), stages=rows)
   for stage in _STAGES.value:
     r = bench_stage(c, stage, _STEPS.value)
     r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0
@@ -86,11 +89,9 @@ def main(argv):
     print(f'{stage:10s} batch {r["global_batch"]:5d}  {r["examples_per_s"]:9.1f} ex/s  step '
           f'{1e3 * r["step_s"]:8.2f} ms  {r["flops_per_step"] / 1e9:8.2f} GFLOP  MFU {100 * r["mfu"]:5.1f}%  '
           f'(compile {r["compile_s"]:.1f} s)', flush=True)
-  out = dict(device=cli.device_description(), preset=c.preset, peak_flops=peak, peak_matmul=n,
-             commit=cli.git_commit(), command=cli.command_line(), stages=rows)
-  print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s on {out["device"]}')
-  if _JSON.value:
-    cli.write_json(_JSON.value, out)
+    if _JSON.value:  # after every stage, so a run cut short still leaves what it measured
+      cli.write_json(_JSON.value, out)
+  print(f'on {out["device"]}')
 
 
 if __name__ == '__main__':
