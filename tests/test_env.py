@@ -14,6 +14,7 @@ from envs.tabletop.tasks import base
 def small_cfg(task, level='L1'):
   c = envcfg.env_config(task, level)
   c.height, c.width = 32, 64
+  c.views = ('top',)   # the front view adds a third to every compile and nothing to these checks
   return c
 
 
