@@ -120,6 +120,9 @@ class Planner(nn.Module):
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, mask, direction, drop)
 
 
+TREES = ('planner', 'policy', 'abstract')   # the parameter trees of Models.init
+
+
 @dataclasses.dataclass(frozen=True)
 class Models:
   cfg: Any
@@ -157,10 +160,16 @@ class Models:
     img, p = self.dummy_inputs()
     return self.abstract.init(key, img, p.tokens, p.img_ref, p.mask, p.bank_images, p.bank_mask)['params']
 
-  def init(self, key):
-    k1, k2, k3 = jax.random.split(key, 3)
-    return {'planner': self.init_planner(k1), 'policy': self.init_policy(k2),
-            'abstract': self.init_abstract(k3)}
+  def init(self, key, trees=TREES):
+    """{tree: params} of the trees asked for; each tree's key is the same whichever are asked for.
+
+    One jitted call per tree: eager Flax init runs op by op and took ~60 s on a 2-core CPU for the
+    tiny preset, a jitted one compiles in a fraction of that (and only the trees a stage trains)."""
+    unknown = set(trees) - set(TREES)
+    if unknown:
+      raise ValueError(f'unknown parameter trees {sorted(unknown)}; allowed: {TREES}')
+    keys = dict(zip(TREES, jax.random.split(key, len(TREES))))
+    return {t: jax.jit(getattr(self, f'init_{t}'))(keys[t]) for t in trees}
 
   # ----- planner -----
   def _apply(self, params, *args, method):

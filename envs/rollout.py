@@ -35,6 +35,14 @@ def change_mask(ids_a, ids_b, moved):
   return lut[ids_a.astype(jnp.int32)] | lut[ids_b.astype(jnp.int32)]
 
 
+def _with_unfinished(final):
+  """The failure code, with an episode still going after the oracle's N steps counted as unfinished
+  (so every episode is a success or has a reason)."""
+  f = final.info['failure']
+  stuck = ~final.info['success'] & (f == 0) & ~final.done
+  return jnp.where(stuck, base.FAILURE_INDEX['oracle_unfinished'], f).astype(f.dtype)
+
+
 def episode_rollout(env: envlib.TabletopEnv, key):
   """One oracle episode (unbatched): reset, then N oracle steps in a scan."""
   n = env.max_oracle_steps
@@ -80,7 +88,7 @@ def episode_rollout(env: envlib.TabletopEnv, key):
       'bank_images': state0.bank_images, 'bank_mask': state0.bank_mask,
       'shape': state0.spec.shape, 'texture': state0.spec.texture, 'active': state0.spec.active,
       'init_pose': state0.spec.init_pose,
-      'success': final.info['success'], 'failure': final.info['failure'],
+      'success': final.info['success'], 'failure': _with_unfinished(final),
       'num_steps': final.info['steps'],
       'sampling_failed': state0.spec.sampling_failed, 'sampling_tries': state0.spec.sampling_tries,
   }

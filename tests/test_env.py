@@ -119,3 +119,15 @@ def test_change_mask_comes_from_ids_of_moved_objects():
   ids_b = jnp.zeros((1, 4, 4), jnp.uint8).at[0, 1, 1].set(1).at[0, 3, 3].set(2)
   m = np.asarray(rollout.change_mask(ids_a, ids_b, jnp.array([True, False])))
   assert m[0, 0, 0] and m[0, 1, 1] and not m[0, 3, 3] and m.sum() == 2
+
+
+def test_an_oracle_still_going_after_its_steps_is_a_failure_with_a_reason():
+  import types
+  final = types.SimpleNamespace(
+      done=jnp.array([True, False, True, False]),
+      info={'success': jnp.array([True, False, False, False]),
+            'failure': jnp.array([0, 0, base.FAILURE_INDEX['wrong_order'], base.FAILURE_INDEX['step_limit']],
+                                 jnp.int32)})
+  got = np.asarray(rollout._with_unfinished(final))
+  np.testing.assert_array_equal(got, [0, base.FAILURE_INDEX['oracle_unfinished'], base.FAILURE_INDEX['wrong_order'],
+                                      base.FAILURE_INDEX['step_limit']])

@@ -32,11 +32,12 @@ def random_params(m, key):
   everything else small and non-zero, so zero-initialised output layers hide no gradient."""
   shapes = jax.eval_shape(m.init, jax.random.PRNGKey(0))
   flat, tree = jax.tree_util.tree_flatten_with_path(shapes)
-  keys = jax.random.split(key, len(flat))
+  # numpy on the host: one jax.random call per leaf shape would compile hundreds of tiny programs.
+  rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2 ** 30)))
   out = []
-  for (path, s), k in zip(flat, keys):
+  for path, s in flat:
     base = 1.0 if jax.tree_util.keystr(path).endswith("['scale']") else 0.0
-    out.append(base + 0.1 * jax.random.normal(k, s.shape, s.dtype))
+    out.append(jnp.asarray(base + 0.1 * rng.standard_normal(s.shape), s.dtype))
   return tree.unflatten(out)
 
 

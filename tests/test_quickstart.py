@@ -13,16 +13,12 @@ import sys
 
 import pytest
 
-import conftest
-
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_small_quickstart_policy_acts_on_subgoals(tmp_path):
   out = tmp_path / 'qs'
   env = dict(os.environ, PYTHONPATH=_ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
-  # It trains for minutes: full XLA optimisation, not the suite's compile-fast level (conftest.py).
-  env['XLA_FLAGS'] = env.get('XLA_FLAGS', '').replace(conftest.TEST_ONLY_XLA_FLAG, '').strip()
   subprocess.run([sys.executable, '-m', 'experiments.quickstart', '--small', '--out', str(out),
                   '--episodes', '64', '--eval_episodes', '32'], check=True, cwd=_ROOT, env=env)
   with open(out / 'quickstart.json') as f:

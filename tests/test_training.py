@@ -42,7 +42,7 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
   c = tiny()
   T.validate(c, stage)
   models = models_lib.make_models(T.resolve(c))
-  params = stages.stage_params(stage, models.init(jax.random.key(0)), 'policy')
+  params = stages.stage_params(stage, models.init(jax.random.key(0), trees=(stages.stage_tree(stage),)), 'policy')
   batch = source.SyntheticSource(c.env, 4, 0, 0, 8).batch(0)
   loss_fn = stages.make_loss(stage, models, c)
   tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params))
@@ -61,7 +61,7 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
 def test_stage1_trains_only_s_and_d():
   c = tiny()
   models = models_lib.make_models(T.resolve(c))
-  params = models.init(jax.random.key(0))['planner']
+  params = models.init(jax.random.key(0), trees=('planner',))['planner']
   mask = stages.trainable_mask('align', params)
   assert all(jax.tree.leaves(mask['align'])) and not any(jax.tree.leaves(mask['unet']))
   frozen2 = stages.trainable_mask('diffusion', params, freeze_align=True)

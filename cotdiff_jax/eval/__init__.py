@@ -124,14 +124,13 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
     model_cfg.views = views
   model_cfg.views = tuple(model_cfg.views)
   models = models_lib.make_models(model_cfg)
-  inits = {'planner': models.init_planner, 'policy': models.init_policy, 'abstract': models.init_abstract}
-  keys = dict(zip(inits, jax.random.split(jax.random.PRNGKey(c.init_seed), 3)))
   params, prov = {}, {}
   for which, (d, p, meta) in loaded.items():
     if which not in trees:
       continue
-    # Fresh weights only where a checkpoint is missing; a jitted init compiles faster than eager runs.
-    params[which] = jax.tree.map(np.asarray, p) if p is not None else jax.jit(inits[which])(keys[which])
+    # Fresh weights only where a checkpoint is missing.
+    params[which] = (jax.tree.map(np.asarray, p) if p is not None else
+                     models.init(jax.random.PRNGKey(c.init_seed), trees=(which,))[which])
     prov[which] = _provenance(params[which], d, meta)
   return models, params, prov
 

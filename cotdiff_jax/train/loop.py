@@ -75,7 +75,7 @@ def resolve_stage1_dir(c) -> str | None:
 
 def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
   """(params, trainable mask, notes) of a fresh run."""
-  all_params = models.init(jax.random.key(c.seed))
+  all_params = models.init(jax.random.key(c.seed), trees=(stages.stage_tree(stage, c.policy.head),))
   params = stages.stage_params(stage, all_params, c.policy.head)
   notes = {}
   freeze = False

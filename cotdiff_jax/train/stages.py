@@ -23,11 +23,14 @@ from cotdiff_jax.nn import layers, vision
 ALIGN_PARTS = ('vision', 'image_pool', 'prompt', 'align', 'mask_head')
 
 
+def stage_tree(stage: str, policy_head: str = 'policy') -> str:
+  """Which of models.init's trees ('planner', 'policy', 'abstract') a stage trains."""
+  return 'planner' if stage in ('align', 'diffusion') else policy_head
+
+
 def stage_params(stage: str, all_params: dict, policy_head: str = 'policy'):
   """The tree a stage trains, out of models.init(key)'s {'planner', 'policy', 'abstract'}."""
-  if stage in ('align', 'diffusion'):
-    return all_params['planner']
-  return all_params[policy_head]
+  return all_params[stage_tree(stage, policy_head)]
 
 
 def trainable_mask(stage: str, params, freeze_align: bool = True):

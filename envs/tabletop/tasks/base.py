@@ -31,6 +31,7 @@ FAILURES = (
     'neighbor_first',       # manipulate_old_neighbor: the neighbour was placed before the dragged object
     'step_limit',           # the episode ran out of steps (set by the env)
     'sampling_failed',      # the scene sampler ran out of its placement budget
+    'oracle_unfinished',    # an oracle rollout's fixed number of steps ended before the task did
 )
 FAILURE_INDEX = {n: i for i, n in enumerate(FAILURES)}
 
