@@ -30,7 +30,13 @@ def chains(task, start, count, level='L1', split='train', seed=0):
   return jax.tree.map(np.asarray, run(keys))
 
 
-@pytest.mark.parametrize('task', envcfg.TASKS)
+# One task per family in the default run (the longest chain of each, and rearrange, whose rollout the
+# tests below compile anyway); the others under -m slow. The kinematic oracle tests cover every task.
+IN_DEFAULT_RUN = ('rearrange', 'pick_in_order_then_restore', 'sweep_without_touching')
+
+
+@pytest.mark.parametrize('task', [t if t in IN_DEFAULT_RUN else pytest.param(t, marks=pytest.mark.slow)
+                                  for t in envcfg.TASKS])
 def test_oracle_solves_a_small_batch_of_every_task(task):
   c = chains(task, 0, 4)
   assert c['success'].all(), (task, c['failure'], c['num_steps'])
