@@ -18,7 +18,7 @@ from experiments.configs import train as T
 steps = int(sys.argv[1]); B = 8
 c = T.get_config('tiny')
 c.data.source = 'dataset'; c.data.dirs = (sys.argv[2],)
-c.optim.lr = 1e-3; c.optim.warmup_steps = 50; c.optim.total_steps = steps; c.steps = steps
+c.optim.lr = 1e-3; c.optim.warmup_steps = min(50, steps // 2); c.optim.total_steps = steps; c.steps = steps
 c.diffusion.stage1_ckpt = ''
 T.validate(c, 'diffusion')
 models = models_lib.make_models(T.resolve(c))
