@@ -166,5 +166,4 @@ def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None):
   # caller compile several tasks' rollouts in parallel threads (XLA compiles outside the GIL).
   run.compile = lambda keys: jitted.lower(place(keys)).compile()
   run.place = place
-  run.jitted = jitted
   return run

@@ -48,8 +48,7 @@ def bench_stage(c, stage: str, steps: int) -> dict:
   models = models_lib.make_models(mcfg)
   mesh = sharding.make_mesh()
   gb = sharding.global_batch_size(c.per_device_batch, mesh)
-  params = stages.stage_params(
-      stage, models.init(jax.random.key(0), trees=(stages.stage_tree(stage, c.policy.head),)), c.policy.head)
+  params = stages.init_params(models, jax.random.key(0), stage, c.policy.head)
   tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params, c.diffusion.freeze_align))
   st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
   compute = jnp.bfloat16 if mcfg.dtype == 'bfloat16' else jnp.float32

@@ -42,7 +42,7 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
   c = tiny()
   T.validate(c, stage)
   models = models_lib.make_models(T.resolve(c))
-  params = stages.stage_params(stage, models.init(jax.random.key(0), trees=(stages.stage_tree(stage),)), 'policy')
+  params = stages.init_params(models, jax.random.key(0), stage)
   batch = source.SyntheticSource(c.env, 4, 0, 0, 8).batch(0)
   loss_fn = stages.make_loss(stage, models, c)
   tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params))

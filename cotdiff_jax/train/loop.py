@@ -75,8 +75,7 @@ def resolve_stage1_dir(c) -> str | None:
 
 def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
   """(params, trainable mask, notes) of a fresh run."""
-  all_params = models.init(jax.random.key(c.seed), trees=(stages.stage_tree(stage, c.policy.head),))
-  params = stages.stage_params(stage, all_params, c.policy.head)
+  params = stages.init_params(models, jax.random.key(c.seed), stage, c.policy.head)
   notes = {}
   freeze = False
   if stage == 'diffusion' and c.diffusion.variant != 'cotdiff':

@@ -7,7 +7,7 @@
   'policy'    F: (x_i, x_{i+1}) -> oracle primitive, or the abstract baseline (prompt, x_i) -> primitive.
 
 Every loss has the update's signature loss_fn(params, batch, rng) -> (loss, aux) with `batch` a
-transition batch of cotdiff_jax.data and `params` the stage's tree (`stage_params`).
+transition batch of cotdiff_jax.data and `params` the stage's tree (`init_params`).
 """
 from __future__ import annotations
 
@@ -28,9 +28,10 @@ def stage_tree(stage: str, policy_head: str = 'policy') -> str:
   return 'planner' if stage in ('align', 'diffusion') else policy_head
 
 
-def stage_params(stage: str, all_params: dict, policy_head: str = 'policy'):
-  """The tree a stage trains, out of models.init(key)'s {'planner', 'policy', 'abstract'}."""
-  return all_params[stage_tree(stage, policy_head)]
+def init_params(models, key, stage: str, policy_head: str = 'policy'):
+  """Fresh parameters of the tree a stage trains (models.init of that tree only)."""
+  tree = stage_tree(stage, policy_head)
+  return models.init(key, trees=(tree,))[tree]
 
 
 def trainable_mask(stage: str, params, freeze_align: bool = True):

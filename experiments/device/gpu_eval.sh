@@ -9,6 +9,6 @@ for m in $METHODS; do
   timeout $L python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu_release \
     --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --no_progress \
     > .state/eval/eval_$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
-  grep -v -E "^[IWE][0-9]{4} |onstant folding|^ *%|^$|This isn|If you" .state/eval/eval_$m.log | tail -16 | cut -c1-250
+  xla_quiet .state/eval/eval_$m.log | tail -16 | cut -c1-250
 done
 tar -cf $OUT/eval_bundle.tar .state/eval; echo "call took $(( $(date +%s) - T0 )) s"

@@ -8,9 +8,9 @@ if [ ! -f .state/bench_done ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee .state/gpu.txt
   python3 -c "import sys,jax,flax,optax,orbax.checkpoint as o,chex,mujoco,numpy,ml_collections; from mujoco import mjx; print(sys.version.split()[0], 'jax',jax.__version__,'flax',flax.__version__,'optax',optax.__version__,'orbax',o.__version__,'chex',chex.__version__,'mujoco',mujoco.__version__,'numpy',numpy.__version__, jax.devices())" 2>&1 | tee -a .state/gpu.txt
   timeout 200 python3 -u -m experiments.bench_train --config=experiments/configs/train.py:gpu --stages policy,diffusion,align --json .state/bench_train_gpu.json > .state/bench_train.log 2>&1; echo "bench_train rc=$?"
-  grep -v -E "^[IWE][0-9]{4} |onstant folding|^ *%|^$|This isn|If you" .state/bench_train.log | tail -6
+  xla_quiet .state/bench_train.log | tail -6
   timeout 200 python3 -m experiments.bench_env --families rearrange --batch_sizes 1024,4096 --repeats 2 --json .state/bench_env_gpu.json > .state/bench_env.log 2>&1; echo "bench_env rc=$?"
-  grep -v -E "^[IWE][0-9]{4} |onstant folding|^ *%|^$|This isn|If you" .state/bench_env.log | tail -14
+  xla_quiet .state/bench_env.log | tail -14
   touch .state/bench_done
 fi
 if [ ! -f .state/steps.txt ]; then
@@ -20,7 +20,7 @@ echo "stage steps: $(cat .state/steps.txt); $(left) s left in this call"
 M=$(python3 -c "print(max(0.5, ($(left) - 75) / 60))")
 timeout $(( $(left) - 40 )) python3 -m experiments.train_all --config=experiments/configs/train.py:gpu --config.workdir=runs/gpu \
   --stage_steps $(cat .state/steps.txt) --minutes $M --resume --export runs/gpu_release --noprogress 2>&1 \
-  | grep -v -E "^[IWE][0-9]{4} |onstant folding|^ *%|^$|This isn|If you|it/s\]|s/it\]" > .state/train_all_$(date +%H%M%S).log
+  | xla_quiet > .state/train_all_$(date +%H%M%S).log
 tail -30 .state/train_all_*.log | cut -c1-300
 tar -cf $OUT/bundle.tar .state runs/gpu_release runs/gpu/*/logs runs/gpu/oracle_stats.json 2>/dev/null
 bash experiments/device/pack_cache.sh 4; ls -la $OUT

@@ -3,6 +3,8 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.85
+# XLA's log noise (absl lines, constant-folding alarms) out of a log: xla_quiet FILE, or in a pipe.
+xla_quiet() { grep -v -E "^[IWE][0-9]{4} |onstant folding|^ *%|^$|This isn|If you|it/s\]|s/it\]" "$@"; }
 # A compile cache brought back by pack_cache.sh and carried as .jaxcache_in/ (fresh machines only).
 if [ -d .jaxcache_in ] && [ ! -d .jax_cache ]; then
   cat .jaxcache_in/jax_cache.tar.part* | tar -xf - && echo "setup: compile cache restored ($(du -sh .jax_cache | cut -f1))"

@@ -6,7 +6,7 @@ sample from those same transitions: does the sampler reproduce what the model wa
 Prints the training loss, the sampled subgoals' MSE to the truth (in [-1, 1] units) beside the MSE of
 simply copying the current frame, and the one-step x0 estimate's MSE per noise level t (fixed noise).
 Results: docs/training.md."""
-import sys, time, json
+import sys, time
 import jax, jax.numpy as jnp, numpy as np
 from cotdiff_jax import models as models_lib, planner
 from cotdiff_jax.train import optim, source, stages, state as state_lib
@@ -22,7 +22,7 @@ c.optim.lr = 1e-3; c.optim.warmup_steps = min(50, steps // 2); c.optim.total_ste
 c.diffusion.stage1_ckpt = ''
 T.validate(c, 'diffusion')
 models = models_lib.make_models(T.resolve(c))
-params = stages.stage_params('diffusion', models.init(jax.random.key(0)), 'policy')
+params = stages.init_params(models, jax.random.key(0), 'diffusion')
 src = source.make_source(c, B)
 batch = src.batch(0)
 loss_fn = stages.make_loss('diffusion', models, c)
