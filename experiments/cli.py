@@ -26,9 +26,11 @@ def define_config(name: str, preset: str = 'tiny'):
       '--config.x=y', lock_config=False)
 
 
-def apply_plain_flags(cfg, mapping: dict):
-  """Copy plain flags that the user set (value not None) into config fields (dotted paths)."""
-  for flag_value, path in mapping.items():
+def apply_plain_flags(cfg, values: dict):
+  """Copy plain flags that the user set into config fields: values maps a dotted path to the flag's
+  value (None = not set, left alone). Keyed by path, not by value: two flags set to the same number
+  (--episodes 16 --batch 16) must both apply."""
+  for path, flag_value in values.items():
     if flag_value is None:
       continue
     node = cfg

@@ -41,9 +41,9 @@ _NO_PROGRESS = flags.DEFINE_bool('no_progress', False, 'no progress bar')
 def main(argv):
   del argv
   c = _CONFIG.value
-  cli.apply_plain_flags(c, {_LEVEL.value: 'level', _EPISODES.value: 'episodes', _METHOD.value: 'method',
-                            _VIEWS.value: 'views', _BATCH.value: 'batch', _STEPS.value: 'planner.steps',
-                            _CKPT.value: 'workdir', _METRIC_NETS.value: 'metric_nets'})
+  cli.apply_plain_flags(c, {'level': _LEVEL.value, 'episodes': _EPISODES.value, 'method': _METHOD.value,
+                            'views': _VIEWS.value, 'batch': _BATCH.value, 'planner.steps': _STEPS.value,
+                            'workdir': _CKPT.value, 'metric_nets': _METRIC_NETS.value})
   if _TASK.value:
     c.tasks = evallib.parse_tasks(_TASK.value)
   if _SEEDS.value:

@@ -82,8 +82,8 @@ def generate(cfg, out_dir: str, progress: bool = True) -> dict:
 def main(argv):
   del argv
   cfg = cli.apply_plain_flags(_CONFIG.value, {
-      _TASK.value: 'task', _LEVEL.value: 'level', _SPLIT.value: 'split', _EPISODES.value: 'episodes',
-      _SEED.value: 'seed'})
+      'task': _TASK.value, 'level': _LEVEL.value, 'split': _SPLIT.value, 'episodes': _EPISODES.value,
+      'seed': _SEED.value})
   out = _OUT.value or os.path.join('data', f'{cfg.task}_{cfg.level}_{cfg.split}_s{cfg.seed}')
   s = generate(cfg, out)
   print(f'wrote {s["episodes"]} episodes to {out}: oracle success {s["oracle_success_rate"]:.3f}, '

@@ -180,3 +180,12 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result():
                                 cfg.diffusion.prediction, cfg.diffusion.clip_x0)
   full = full(pp)
   np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)
+
+
+def test_plain_flags_set_to_equal_values_all_apply():
+  """--episodes 16 --batch 16: both reach the config (they once collided as dict keys)."""
+  import ml_collections
+  from experiments import cli
+  c = ml_collections.ConfigDict(dict(episodes=100, batch=4, level='L1', planner=dict(steps=0)))
+  cli.apply_plain_flags(c, {'episodes': 16, 'batch': 16, 'level': None, 'planner.steps': 16})
+  assert (c.episodes, c.batch, c.level, c.planner.steps) == (16, 16, 'L1', 16)

@@ -101,6 +101,24 @@ def test_update_lowers_loss_and_reports_metrics(setup):
   assert not np.allclose(e, p) and not np.allclose(e, p0)
 
 
+def test_ema_warms_up_instead_of_keeping_the_random_init():
+  """EMA step by step against a plain numpy reference with decay min(d, (1 + t) / (10 + t)).
+
+  A fixed decay of 0.9999 would leave 0.9999^40 = 99.6% of the init after 40 steps."""
+  state, tx = fresh()
+  update = st.make_update_fn(toy_loss, tx, ema_decay=0.9999)
+  ema = host(state.params)['out']['kernel'].astype(np.float64)
+  for t in range(40):
+    state, _ = update(state, toy_batch(seed=t))
+    d = min(0.9999, (1 + t) / (10 + t))
+    ema = d * ema + (1 - d) * host(state.params)['out']['kernel']
+  np.testing.assert_allclose(host(state.ema_params)['out']['kernel'], ema, rtol=1e-5, atol=1e-6)
+  init, _ = fresh()
+  p0, p = host(init.params)['out']['kernel'], host(state.params)['out']['kernel']
+  e = host(state.ema_params)['out']['kernel']
+  assert np.abs(e - p).max() < 0.5 * np.abs(p0 - p).max()   # nearer the trained weights than the init
+
+
 def test_resume_equals_uninterrupted_run_and_metadata_round_trip(setup, tmp_path):
   _, update = setup
   batches = [toy_batch(seed=i) for i in range(6)]

@@ -79,6 +79,16 @@ def _select(ok, new, old):
   return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
+def ema_decay_at(step, ema_decay: float):
+  """The EMA decay used at `step` (0-based): min(ema_decay, (1 + step) / (10 + step)).
+
+  Without the warm-up a decay of 0.9999 still weighs the random initial weights by 0.9999^6000 = 55%
+  after 6000 steps: the gpu preset's first planner release sampled pure noise for that reason.
+  """
+  step = jnp.asarray(step, jnp.float32)
+  return jnp.minimum(jnp.float32(ema_decay), (1.0 + step) / (10.0 + step))
+
+
 def make_update_fn(loss_fn: LossFn, optimizer: optax.GradientTransformation, ema_decay: float = 0.999,
                    compute_dtype=jnp.float32, schedule: optax.Schedule | None = None, mesh=None,
                    jit: bool = True):
@@ -105,7 +115,8 @@ def make_update_fn(loss_fn: LossFn, optimizer: optax.GradientTransformation, ema
     ok = loss_finite & grads_finite
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state.ema_params, params)
+    d = ema_decay_at(state.step, ema_decay)
+    ema = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
     new_state = state.replace(
         step=jnp.where(ok, state.step + 1, state.step),
         params=_select(ok, params, state.params),

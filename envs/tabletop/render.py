@@ -297,9 +297,13 @@ class _Slots(NamedTuple):
 
 
 def _slots_of(scene: Scene) -> _Slots:
-  return _Slots(jnp.asarray(scene.pos, jnp.float32), jax.vmap(quat_to_rot)(jnp.asarray(scene.quat, jnp.float32)),
-                jnp.maximum(jnp.asarray(scene.scale, jnp.float32), 1e-3), jnp.asarray(scene.shape, jnp.int32),
-                jnp.asarray(scene.texture, jnp.int32), jnp.asarray(scene.active, bool))
+  sl = _Slots(jnp.asarray(scene.pos, jnp.float32), jax.vmap(quat_to_rot)(jnp.asarray(scene.quat, jnp.float32)),
+              jnp.maximum(jnp.asarray(scene.scale, jnp.float32), 1e-3), jnp.asarray(scene.shape, jnp.int32),
+              jnp.asarray(scene.texture, jnp.int32), jnp.asarray(scene.active, bool))
+  # A scene XLA can prove empty (a task without a goal scene renders all slots inactive) would otherwise
+  # have its whole [B, K, parts, pixels] cast constant-folded at compile time, element by element:
+  # 64 s of a 140 s compile for same_shape at batch 256. The barrier hides the values from the folder.
+  return jax.lax.optimization_barrier(sl)
 
 
 def _cast_group(sl: _Slots, cam, cam_axis, r0, c0, parts, planes_n, wh, ww, ortho):

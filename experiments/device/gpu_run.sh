@@ -9,8 +9,10 @@ if [ ! -f .state/bench_done ]; then
   python3 -c "import sys,jax,flax,optax,orbax.checkpoint as o,chex,mujoco,numpy,ml_collections; from mujoco import mjx; print(sys.version.split()[0], 'jax',jax.__version__,'flax',flax.__version__,'optax',optax.__version__,'orbax',o.__version__,'chex',chex.__version__,'mujoco',mujoco.__version__,'numpy',numpy.__version__, jax.devices())" 2>&1 | tee -a .state/gpu.txt
   timeout 200 python3 -u -m experiments.bench_train --config=experiments/configs/train.py:gpu --stages policy,diffusion,align --json .state/bench_train_gpu.json > .state/bench_train.log 2>&1; echo "bench_train rc=$?"
   xla_quiet .state/bench_train.log | tail -6
-  timeout 200 python3 -m experiments.bench_env --families rearrange --batch_sizes 1024,4096 --repeats 2 --json .state/bench_env_gpu.json > .state/bench_env.log 2>&1; echo "bench_env rc=$?"
-  xla_quiet .state/bench_env.log | tail -14
+  if [ "${BENCH_ENV:-0}" = 1 ]; then  # measured once on an H200 (docs/benchmarks.md); BENCH_ENV=1 repeats it
+    timeout 200 python3 -m experiments.bench_env --families rearrange --batch_sizes 1024,4096 --repeats 2 --json .state/bench_env_gpu.json > .state/bench_env.log 2>&1; echo "bench_env rc=$?"
+    xla_quiet .state/bench_env.log | tail -14
+  fi
   touch .state/bench_done
 fi
 if [ ! -f .state/steps.txt ]; then
@@ -21,7 +23,7 @@ M=$(python3 -c "print(max(0.5, ($(left) - 75) / 60))")
 timeout $(( $(left) - 40 )) python3 -m experiments.train_all --config=experiments/configs/train.py:gpu --config.workdir=runs/gpu \
   --stage_steps $(cat .state/steps.txt) --minutes $M --resume --export runs/gpu_release --noprogress 2>&1 \
   | xla_quiet > .state/train_all_$(date +%H%M%S).log
-tail -30 .state/train_all_*.log | cut -c1-300
+tail -n 30 "$(ls -t .state/train_all_*.log | head -1)" | cut -c1-300
 tar -cf $OUT/bundle.tar .state runs/gpu_release runs/gpu/*/logs runs/gpu/oracle_stats.json 2>/dev/null
 bash experiments/device/pack_cache.sh 4; ls -la $OUT
 echo "call took $(( $(date +%s) - T0 )) s"
