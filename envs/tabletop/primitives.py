@@ -20,7 +20,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from envs.tabletop import assets, scene
+from envs.tabletop import assets, linalg, scene
 from envs.tabletop.tasks.base import quat_yaw, wrap_angle, yaw_quat
 
 MonitorFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -57,6 +57,13 @@ class PrimInfo:
 
 
 # ---------------------------------------------------------------- small quaternion / box geometry
+
+
+def physics_step(mx, data):
+  """One mjx.step; on a CPU backend traced with plain-JAX Cholesky (envs/tabletop/linalg.py: jaxlib
+  0.10's batched LAPACK Cholesky can deadlock XLA:CPU's thread pool)."""
+  with linalg.cpu_safe():
+    return mjx.step(mx, data)
 
 def _quat_mul(a, b):
   aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
@@ -159,7 +166,7 @@ def _run(fm: scene.FamilyModel, data: mjx.Data, active, monitor_fn: MonitorFn, t
         jnp.where(grasp_now, welds, data.eq_active[weld_eq]))
     eq_active = eq_active.at[weld_eq].set(eq_active[weld_eq] & (i != release_step))
     data = data.replace(eq_active=eq_active)
-    data = mjx.step(fm.mx.replace(eq_data=eq_data), data)
+    data = physics_step(fm.mx.replace(eq_data=eq_data), data)
     data = scene.pin_parked(fm, data, active)
     flags = flags | monitor_fn(*scene.read_state(fm, data))
     return (data, eq_data, flags), None
@@ -310,7 +317,7 @@ def push(fm: scene.FamilyModel, data: mjx.Data, action: jax.Array, active: jax.A
     eq_data = eq_data.at[weld_eq].set(jnp.where(new[:, None], rows, eq_data[weld_eq]))
     carried = (carried | new) & stroke
     data = data.replace(eq_active=data.eq_active.at[weld_eq].set(carried))
-    data = mjx.step(fm.mx.replace(eq_data=eq_data), data)
+    data = physics_step(fm.mx.replace(eq_data=eq_data), data)
     data = scene.pin_parked(fm, data, active)
     flags = flags | monitor_fn(*scene.read_state(fm, data))
     return (data, eq_data, carried, flags), None
