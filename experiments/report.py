@@ -2,6 +2,7 @@
 
   python -m experiments.report --evals runs/eval --records runs/eval/records [--metric_nets runs/metric_nets]
       [--out docs/results.md] [--fig_dir docs/img/results]
+  python -m experiments.report --loss_curves runs/gpu --loss_png docs/img/training/gpu_h100_losses.png
 
 --evals: a directory of experiments.evaluate --json files (or a comma list of files); --records: the
 per-episode records (docs/evaluation.md). With --metric_nets (the frozen, validated nets of
@@ -250,6 +251,25 @@ def line_figure(curves: list[np.ndarray], h=200, step_px=60, ymax=1.2) -> np.nda
   return img
 
 
+def loss_curves(workdir: str, points: int = 60) -> dict[str, np.ndarray]:
+  """{stage: loss [points] divided by its first logged value} from <workdir>/<stage>/logs/metrics.jsonl
+  (resumed runs append to the same file; a stage's rows are sorted by step, later duplicates win)."""
+  out = {}
+  for path in sorted(glob.glob(os.path.join(workdir, '*', 'logs', 'metrics.jsonl'))):
+    by_step = {}
+    with open(path) as f:
+      for line in f:
+        row = json.loads(line)
+        if 'loss' in row:
+          by_step[int(row['step'])] = float(row['loss'])
+    if len(by_step) < 2:
+      continue
+    loss = np.array([by_step[k] for k in sorted(by_step)])
+    idx = np.linspace(0, len(loss) - 1, min(points, len(loss))).round().astype(int)
+    out[path.split(os.sep)[-3]] = loss[idx] / loss[0]
+  return out
+
+
 def chain_figure(rows: list[np.ndarray], pad=2) -> np.ndarray:
   """rows: each [T, H, W, 3] (frames left to right); rows stacked, white gaps."""
   t = max(r.shape[0] for r in rows)
@@ -365,7 +385,22 @@ def main(argv=None) -> int:
   ap.add_argument('--metric_nets', default=None)
   ap.add_argument('--out', default=os.path.join('docs', 'results.md'))
   ap.add_argument('--fig_dir', default=os.path.join('docs', 'img', 'results'))
+  ap.add_argument('--loss_curves', default=None, metavar='WORKDIR',
+                  help='instead of the report: one PNG (--loss_png) of every stage\'s normalised loss in WORKDIR')
+  ap.add_argument('--loss_png', default=os.path.join('docs', 'img', 'training', 'losses.png'))
   args = ap.parse_args(argv)
+  if args.loss_curves:
+    from envs.tabletop import render
+    curves = loss_curves(args.loss_curves)
+    if not curves:
+      print(f'no <stage>/logs/metrics.jsonl with losses under {args.loss_curves!r}', file=sys.stderr)
+      return 1
+    os.makedirs(os.path.dirname(args.loss_png) or '.', exist_ok=True)
+    render.write_png(args.loss_png, line_figure(list(curves.values()), step_px=6, ymax=1.1))
+    for k, (name, c) in enumerate(curves.items()):
+      print(f'{name}: colour RGB{tuple(int(v) for v in PALETTE[k % len(PALETTE)])}, loss ratio last/first {c[-1]:.3f}')
+    print(f'wrote {args.loss_png}')
+    return 0
   evals = load_evals(args.evals)
   rec_dir = args.records or (os.path.join(args.evals, 'records') if os.path.isdir(args.evals) else '')
   recs = load_record_set(rec_dir) if rec_dir and os.path.isdir(rec_dir) else {}
