@@ -189,3 +189,20 @@ def test_plain_flags_set_to_equal_values_all_apply():
   c = ml_collections.ConfigDict(dict(episodes=100, batch=4, level='L1', planner=dict(steps=0)))
   cli.apply_plain_flags(c, {'episodes': 16, 'batch': 16, 'level': None, 'planner.steps': 16})
   assert (c.episodes, c.batch, c.level, c.planner.steps) == (16, 16, 'L1', 16)
+
+
+def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
+  import json as _json
+  from experiments import report
+  d = tmp_path / 'policy' / 'logs'
+  d.mkdir(parents=True)
+  rows = [{'step': 100, 'loss': 2.0}, {'step': 50, 'loss': 4.0}, {'step': 150, 'loss': 1.0}, {'step': 150, 'loss': 0.5}]
+  (d / 'metrics.jsonl').write_text(''.join(_json.dumps(r) + '\n' for r in rows))   # a resumed run re-logs 150
+  (tmp_path / 'empty' / 'logs').mkdir(parents=True)
+  (tmp_path / 'empty' / 'logs' / 'metrics.jsonl').write_text('')
+  curves = report.loss_curves(str(tmp_path))
+  assert list(curves) == ['policy']
+  np.testing.assert_allclose(curves['policy'], [1.0, 0.5, 0.125])
+  png = tmp_path / 'l.png'
+  assert report.main(['--loss_curves', str(tmp_path), '--loss_png', str(png)]) == 0
+  assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
