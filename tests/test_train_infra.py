@@ -295,3 +295,23 @@ def test_four_faked_devices_match_one_device():
   out = subprocess.run([sys.executable, '-c', MULTI_DEVICE_SCRIPT, os.path.dirname(__file__)],
                        env=env, capture_output=True, text=True, timeout=300)
   assert 'MULTI_DEVICE_OK' in out.stdout, out.stdout[-2000:] + out.stderr[-4000:]
+
+
+def test_debias_ema_recovers_the_average_of_the_trained_iterates():
+  """experiments/diagnostics/debias_ema.py on a plain EMA started at p0: the init's d^T share is
+  removed from trained leaves and frozen leaves are left alone."""
+  from experiments.diagnostics.debias_ema import debias
+  r = np.random.default_rng(0)
+  d, steps = 0.99, 60
+  p0 = {'w': r.normal(size=(3,)), 'frozen': r.normal(size=(2,))}
+  e = dict(p0)
+  iterates = [r.normal(size=(3,)) + 5.0 for _ in range(steps)]
+  for p in iterates:
+    e = {'w': d * e['w'] + (1 - d) * p, 'frozen': e['frozen']}
+  weights = np.array([(1 - d) * d ** (steps - 1 - t) for t in range(steps)])
+  want = (weights[:, None] * np.array(iterates)).sum(0) / weights.sum()
+  got = debias(e, p0, {'w': True, 'frozen': False}, d, steps)
+  np.testing.assert_allclose(got['w'], want, rtol=1e-5)
+  np.testing.assert_allclose(got['frozen'], p0['frozen'], rtol=1e-6)
+  with pytest.raises(ValueError, match='nothing to recover'):
+    debias(e, p0, {'w': True, 'frozen': False}, 0.99999, 10)
