@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cotdiff_jax.diffusion import guidance, samplers, schedules
+from cotdiff_jax.diffusion import guidance, samplers, schedules, targets
 from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, unet, vision
 from envs.tabletop import assets, prompts
 
@@ -227,8 +227,12 @@ class Models:
                                guidance.drop_patterns(levels), jnp.asarray(weights, jnp.float32))
     k_noise, k_sample = jax.random.split(key)
     x_T = jax.random.normal(k_noise, xi.shape, jnp.float32)
-    return samplers.ddim_sample(model_fn, self.schedule, x_T, k_sample, steps or d.sample_steps,
-                                d.eta if eta is None else eta, d.prediction, d.clip_x0, return_x0s)
+    out = samplers.ddim_sample(model_fn, self.schedule, x_T, k_sample, steps or d.sample_steps,
+                               d.eta if eta is None else eta, d.prediction, d.clip_x0, return_x0s)
+    residual = targets.is_residual(d)
+    if return_x0s:
+      return targets.decode(out[0], xi, residual), targets.decode(out[1], xi[None], residual)
+    return targets.decode(out, xi, residual)
 
   # ----- policy and baseline -----
   def policy_apply(self, params, obs, subgoal):

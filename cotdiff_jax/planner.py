@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cotdiff_jax import models as models_lib
-from cotdiff_jax.diffusion import guidance, samplers
+from cotdiff_jax.diffusion import guidance, samplers, targets
 from envs import rollout
 
 METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'oracle_subgoal')
@@ -85,8 +85,9 @@ def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: Plann
   model_fn = guidance.guided(models.denoiser(planner_params, cond, xi, 0), patterns,
                              jnp.asarray(weights, jnp.float32))
   x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), xi.shape[1:], jnp.float32))(keys)
-  return samplers.ddim_sample(model_fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), s.steps,
-                              s.eta, models.cfg.diffusion.prediction, models.cfg.diffusion.clip_x0)
+  out = samplers.ddim_sample(model_fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), s.steps,
+                             s.eta, models.cfg.diffusion.prediction, models.cfg.diffusion.clip_x0)
+  return targets.decode(out, xi, targets.is_residual(models.cfg.diffusion))
 
 
 def episode_prompt(states, tokens=None, img_ref=None, mask=None) -> models_lib.Prompt:

@@ -42,7 +42,7 @@ def test_q_sample_statistics():
   assert abs(float(xt.std()) - math.sqrt(1 - a)) < 0.02
 
 
-@pytest.mark.parametrize('prediction', ['eps', 'v'])
+@pytest.mark.parametrize('prediction', ['eps', 'v', 'x0'])
 def test_prediction_round_trip(prediction):
   sc = sch.linear_schedule(50)
   k1, k2 = jax.random.split(jax.random.PRNGKey(1))
@@ -63,7 +63,7 @@ def _oracle(sc, x0, prediction):
   return fn
 
 
-@pytest.mark.parametrize('prediction', ['eps', 'v'])
+@pytest.mark.parametrize('prediction', ['eps', 'v', 'x0'])
 def test_ddim_recovers_x0_with_true_noise(prediction):
   sc = sch.cosine_schedule(100)
   x0 = jax.random.uniform(jax.random.PRNGKey(2), (3, 2, 4, 8, 3), minval=-1, maxval=1)
@@ -131,3 +131,46 @@ def test_sample_cond_drop_rates():
   drop = guidance.sample_cond_drop(jax.random.PRNGKey(0), 20000, {'frame': 0.0, 'align': 0.3, 'all': 0.1})
   rate = np.asarray(drop).mean(0)
   assert abs(rate[0] - 0.1) < 0.015 and abs(rate[1] - (1 - 0.7 * 0.9)) < 0.015 and abs(rate[2] - 0.1) < 0.015
+
+
+def test_residual_target_round_trip_and_zero_where_nothing_moves():
+  from cotdiff_jax.diffusion import targets
+  rng = np.random.default_rng(0)
+  cur = rng.integers(0, 256, (2, 1, 4, 6, 3), dtype=np.uint8)
+  nxt = cur.copy()
+  nxt[:, :, 1:3, 2:4] = rng.integers(0, 256, (2, 1, 2, 2, 3), dtype=np.uint8)  # one "object" moved
+  sig = np.asarray(targets.encode(nxt, cur, True))
+  assert sig.min() >= -1.0 and sig.max() <= 1.0
+  moved = np.zeros(cur.shape, bool)
+  moved[:, :, 1:3, 2:4] = True
+  assert np.all(sig[~moved] == 0.0) and np.abs(sig[moved]).max() > 0.0
+  back = np.asarray(targets.decode(jnp.asarray(sig), cur, True))
+  np.testing.assert_allclose(back, nxt / 127.5 - 1.0, atol=1e-6)
+  # decode keeps the image range whatever the sampler produced; the frame mode is the identity
+  assert np.abs(np.asarray(targets.decode(jnp.full(cur.shape, 0.9), cur, True))).max() <= 1.0
+  np.testing.assert_array_equal(np.asarray(targets.encode(nxt, cur, False)), nxt / np.float32(127.5) - 1.0)
+  assert targets.is_residual({'residual': True}) and not targets.is_residual({})
+
+
+def test_residual_planner_with_an_oracle_denoiser_returns_the_true_next_frame():
+  """The sampler on the residual signal plus decode: an exact predictor of r gives x_{i+1} back."""
+  from cotdiff_jax.diffusion import targets
+  sc = sch.cosine_schedule(100)
+  rng = np.random.default_rng(1)
+  cur = jnp.asarray(rng.integers(0, 256, (2, 1, 8, 8, 3), dtype=np.uint8))
+  nxt = cur.at[:, :, :3].set(200)
+  r = targets.encode(nxt, cur, True)
+  out = samplers.ddim_sample(_oracle(sc, r, 'v'), sc, jax.random.normal(jax.random.PRNGKey(0), r.shape),
+                             jax.random.PRNGKey(1), 10, 0.0, 'v')
+  np.testing.assert_allclose(np.asarray(targets.decode(out, cur, True)), np.asarray(nxt) / 127.5 - 1.0,
+                             atol=1e-3)
+
+
+def test_residual_needs_frame_concat():
+  from experiments.configs import model as model_configs
+  cfg = model_configs.model_config('tiny')
+  cfg.unet.frame_concat = False
+  with pytest.raises(ValueError, match='diffusion.residual'):
+    model_configs.validate_model_config(cfg)
+  cfg.diffusion.residual = False
+  model_configs.validate_model_config(cfg)

@@ -168,7 +168,7 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result():
   fast = jax.jit(lambda pp: planner_lib.sample_subgoal(models, pp, img, img, prompt, keys,
                                                       planner_lib.PlannerSettings(steps=2, weights=(1.0, 1.0))))(pp)
   # The full guided form with unit weights telescopes to the conditional prediction.
-  from cotdiff_jax.diffusion import guidance, samplers
+  from cotdiff_jax.diffusion import guidance, samplers, targets
 
   @jax.jit
   def full(pp):
@@ -176,8 +176,9 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result():
     fn = guidance.guided(models.denoiser(pp, cond, img, 0),
                          guidance.drop_patterns(cfg.diffusion.guidance_levels), np.ones(2, np.float32))
     x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), img.shape[1:]))(keys)
-    return samplers.ddim_sample(fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), 2, 0.0,
-                                cfg.diffusion.prediction, cfg.diffusion.clip_x0)
+    out = samplers.ddim_sample(fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), 2, 0.0,
+                               cfg.diffusion.prediction, cfg.diffusion.clip_x0)
+    return targets.decode(out, img, targets.is_residual(cfg.diffusion))
   full = full(pp)
   np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cotdiff_jax.diffusion import guidance, schedules as sch
+from cotdiff_jax.diffusion import guidance, schedules as sch, targets
 from cotdiff_jax.nn import layers, vision
 
 
@@ -53,8 +53,9 @@ def diffusion_loss(models, params, batch: dict, prompt, key, bidirectional: bool
   b = xi.shape[0]
   k_t, k_ef, k_eb, k_df, k_db = jax.random.split(key, 5)
   t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
-  tgt_fwd = layers.to_unit_range(xnext)
-  tgt_bwd = layers.to_unit_range(xi)
+  residual = targets.is_residual(d)
+  tgt_fwd = targets.encode(xnext, xi, residual)
+  tgt_bwd = targets.encode(xi, xnext, residual)
   eps_f = jax.random.normal(k_ef, tgt_fwd.shape)
   eps_b = jax.random.normal(k_eb, tgt_bwd.shape)
   xt_f = sch.q_sample(sched, tgt_fwd, t, eps_f)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-PREDICTIONS = ('eps', 'v')
+PREDICTIONS = ('eps', 'v', 'x0')
 SCHEDULES = ('linear', 'cosine')
 
 
@@ -84,6 +84,8 @@ def target(sched: Schedule, x0, t, eps, prediction: str):
   if prediction == 'v':
     a = abar_at(sched, t, x0)
     return jnp.sqrt(a) * eps - jnp.sqrt(1.0 - a) * x0
+  if prediction == 'x0':
+    return x0
   raise ValueError(f'prediction must be one of {PREDICTIONS}, got {prediction!r}')
 
 
@@ -97,6 +99,11 @@ def to_x0_eps(sched: Schedule, x_t, t, out, prediction: str):
   elif prediction == 'v':
     x0 = sa * x_t - s1a * out
     eps = s1a * x_t + sa * out
+  elif prediction == 'x0':
+    # A low-variance signal (the residual target, diffusion/targets.py) is ~0 almost everywhere: predicting
+    # it needs no copy of x_t through the network, which eps and v need at every noise level.
+    x0 = out
+    eps = (x_t - sa * x0) / s1a
   else:
     raise ValueError(f'prediction must be one of {PREDICTIONS}, got {prediction!r}')
   return x0, eps

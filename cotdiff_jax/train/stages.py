@@ -15,7 +15,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cotdiff_jax.diffusion import guidance, losses, schedules as sch
+from cotdiff_jax.diffusion import guidance, losses, schedules as sch, targets
 from cotdiff_jax.models import Prompt, pad_prompt
 from cotdiff_jax.nn import layers, vision
 
@@ -110,9 +110,11 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
   sched = models.schedule
   patch = models.cfg.vision.patch
 
+  residual = targets.is_residual(d)
+
   def term(params, cond, clean, cond_frame, direction, t, key):
     k_eps, k_drop = jax.random.split(key)
-    x = layers.to_unit_range(clean)
+    x = targets.encode(clean, cond_frame, residual)
     eps = jax.random.normal(k_eps, x.shape, jnp.float32)
     x_t = sch.q_sample(sched, x, t, eps)
     drop = guidance.sample_cond_drop(k_drop, x.shape[0], d.cond_dropout)

@@ -34,7 +34,10 @@ def _base() -> ml_collections.ConfigDict:
   c.unet = ml_collections.ConfigDict(dict(
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2))
   c.diffusion = ml_collections.ConfigDict(dict(
-      schedule='cosine', num_steps=1000, prediction='v', bidirectional=True,
+      # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
+      # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
+      # only adds the move (cotdiff_jax/diffusion/targets.py; the overfit check in docs/training.md).
+      schedule='cosine', num_steps=1000, prediction='x0', bidirectional=True, residual=True,
       # Condition dropout for classifier-free guidance: independent drop probability per condition,
       # plus 'all' (every condition at once, the unconditional branch).
       cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
@@ -133,10 +136,13 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion
+  if d.get('residual', False) and not u.frame_concat:
+    bad('diffusion.residual', True, 'False when unet.frame_concat=False (the sample is added to the frame '
+        'E sees; the frame-concat ablation diffuses whole frames)')
   if d.schedule not in ('linear', 'cosine'):
     bad('diffusion.schedule', d.schedule, "'linear' or 'cosine'")
-  if d.prediction not in ('eps', 'v'):
-    bad('diffusion.prediction', d.prediction, "'eps' or 'v'")
+  if d.prediction not in ('eps', 'v', 'x0'):
+    bad('diffusion.prediction', d.prediction, "'eps', 'v' or 'x0'")
   if not 10 <= d.num_steps <= 4000:
     bad('diffusion.num_steps', d.num_steps, '[10, 4000]')
   if not 1 <= d.sample_steps <= d.num_steps:

@@ -67,6 +67,7 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
       freeze_align=True,            # keep S (vision, prompt encoder, alignment, mask head) frozen
       forward=True, backward=True,  # Eq. 2's two terms (ablations switch either off)
       frame_concat=True,
+      residual=True,                # E denoises x_next - x_cond (diffusion/targets.py); needs frame_concat
       cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
       mask_weight=0.0,              # keep the stage-1 mask loss while S is fine-tuned
       ema_decay=0.99,
@@ -135,6 +136,7 @@ def resolve(c) -> ml_collections.ConfigDict:
   m = c.model.copy_and_resolve_references()
   d = c.diffusion
   m.unet.frame_concat = bool(d.frame_concat)
+  m.diffusion.residual = bool(d.residual)
   m.diffusion.bidirectional = bool(d.backward)
   m.diffusion.cond_dropout = ml_collections.ConfigDict(dict(d.cond_dropout))
   if d.variant != 'cotdiff':

@@ -1,6 +1,7 @@
 # One device call: train_all until the call's budget (resuming what the machine already has), bundle
 # results; once every stage is done, the training benchmark with the time that is left.
 # usage: bash experiments/device/gpu_run.sh SECONDS_FOR_THIS_CALL TRAIN_BUDGET_SECONDS_TOTAL
+#        STEPS=policy=N,align=N,diffusion=N,abstract=N bash ...   (explicit stage steps instead of plan_steps)
 T0=$(date +%s); CALL=${1:-560}; TB=${2:-1300}
 source experiments/device/setup.sh
 mkdir -p .state
@@ -15,6 +16,7 @@ if [ "${BENCH_ENV:-0}" = 1 ] && [ ! -f .state/bench_env_gpu.json ]; then  # meas
 fi
 # Stage steps sized for TB seconds of training from the H100 step times of session 4 (plan_steps.py),
 # or from a bench_train JSON of this machine when one exists.
+[ -n "${STEPS:-}" ] && [ ! -f .state/steps.txt ] && echo "$STEPS" > .state/steps.txt
 [ -f .state/steps.txt ] || python3 experiments/device/plan_steps.py .state/bench_train_gpu.json $TB > .state/steps.txt
 echo "stage steps: $(cat .state/steps.txt); $(left) s left in this call"
 M=$(python3 -c "print(max(0.5, ($(left) - 75) / 60))")
