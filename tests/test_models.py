@@ -23,6 +23,7 @@ def tiny_cfg(**unet):
   # Smallest graphs that still have every kind of part (compile time is this file's cost in CI).
   c.vision.depth, c.prompt.depth, c.abstract.vision_depth, c.abstract.prompt_depth = 0, 0, 0, 0
   c.unet.update(dict(mults=(1,), attn_levels=(0,)), **unet)
+  c.diffusion.residual = c.unet.frame_concat  # the residual signal is added to the concatenated frame
   validate_model_config(c)
   return c
 

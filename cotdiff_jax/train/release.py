@@ -69,28 +69,44 @@ def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'e
     raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
   params, meta = checkpoint.load_params(ckpt_dir, which=which, step=step)
   flat = flatten_params(params)
-  arrays, bf16 = {}, []
-  for k, v in flat.items():
-    if np.issubdtype(v.dtype, np.floating):
-      v = v.astype(np.float32)
-      if dtype == 'bfloat16':
-        v = v.astype(ml_dtypes.bfloat16).view(np.uint16)
-        bf16.append(k)
-    arrays[k] = v
-  os.makedirs(out_dir, exist_ok=True)
-  tmp = os.path.join(out_dir, '.tmp_' + PARAMS_FILE)
-  with open(tmp, 'wb') as f:
-    np.savez(f, **arrays)
-  os.replace(tmp, os.path.join(out_dir, PARAMS_FILE))
+  floats = {k for k, v in flat.items() if np.issubdtype(v.dtype, np.floating)}
+  written = write_params(flat, out_dir, floats if dtype == 'bfloat16' else set())
   manifest = {m: meta.get(k) for m, k in MANIFEST_FROM_META.items()}
   manifest.update(
       format=FORMAT, format_version=1, which=which, dtype=dtype,
       export_commit=checkpoint.git_commit(), checkpoint=os.path.abspath(ckpt_dir),
-      params_file=PARAMS_FILE, sha256=sha256_file(os.path.join(out_dir, PARAMS_FILE)),
-      bf16_leaves=sorted(bf16), num_params=int(sum(a.size for a in arrays.values())))
-  with open(os.path.join(out_dir, MANIFEST), 'w') as f:
-    json.dump(manifest, f, indent=1, sort_keys=True)
+      params_file=PARAMS_FILE, **written)
+  write_manifest(manifest, out_dir)
   return manifest
+
+
+def write_params(flat: dict, out_dir: str, bf16_leaves: set) -> dict:
+  """params.npz of a flat {path: array} tree, atomically (a reader never sees half a file); float leaves
+  as float32, those named in bf16_leaves as bfloat16 bit patterns. -> the manifest's sha256, bf16_leaves
+  and num_params."""
+  arrays = {}
+  for k, v in flat.items():
+    v = np.asarray(v)
+    if np.issubdtype(v.dtype, np.floating):
+      v = v.astype(np.float32)
+      if k in bf16_leaves:
+        v = v.astype(ml_dtypes.bfloat16).view(np.uint16)
+    arrays[k] = v
+  os.makedirs(out_dir, exist_ok=True)
+  path = os.path.join(out_dir, PARAMS_FILE)
+  tmp = os.path.join(out_dir, '.tmp_' + PARAMS_FILE)
+  with open(tmp, 'wb') as f:
+    np.savez(f, **arrays)
+  os.replace(tmp, path)
+  return dict(sha256=sha256_file(path), bf16_leaves=sorted(set(bf16_leaves) & set(arrays)),
+              num_params=int(sum(a.size for a in arrays.values())))
+
+
+def write_manifest(manifest: dict, out_dir: str) -> None:
+  tmp = os.path.join(out_dir, '.tmp_' + MANIFEST)
+  with open(tmp, 'w') as f:
+    json.dump(manifest, f, indent=1, sort_keys=True)
+  os.replace(tmp, os.path.join(out_dir, MANIFEST))
 
 
 def is_release(path: str) -> bool:

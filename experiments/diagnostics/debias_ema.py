@@ -16,12 +16,10 @@ by 1 / (1 - d^T). The output manifest says all of this (`ema_debiased`).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
 import ml_collections
-import ml_dtypes
 import numpy as np
 
 from cotdiff_jax import models as models_lib
@@ -47,26 +45,19 @@ def main(argv=None):
   params, man = release.load_release(a.src)
   cfg = man['config']
   stage = man['stage']
-  decay = float(cfg[stage if stage != 'abstract' else 'policy']['ema_decay'])
+  # The abstract baseline trains in the policy stage (policy.head='abstract'), under its EMA settings.
+  decay = stages.ema_decay('policy' if stage == 'abstract' else stage, ml_collections.ConfigDict(cfg))
   seed = cfg['seed'] if a.seed is None else a.seed
   models = models_lib.make_models(ml_collections.ConfigDict(man['model_config']))
   init = jax.device_get(stages.init_params(models, jax.random.key(seed), stage, man.get('policy_head') or 'policy'))
   freeze = stage == 'diffusion' and cfg['diffusion']['freeze_align'] and cfg['diffusion']['variant'] == 'cotdiff'
   trainable = stages.trainable_mask(stage, init, freeze)
   fixed = debias(params, init, trainable, decay, int(man['steps']))
-  flat = release.flatten_params(fixed)
-  os.makedirs(a.dst, exist_ok=True)
-  arrays = {k: v.astype(ml_dtypes.bfloat16).view(np.uint16) if k in set(man['bf16_leaves']) else v
-            for k, v in flat.items()}
-  path = os.path.join(a.dst, man['params_file'])
-  with open(path, 'wb') as f:
-    np.savez(f, **arrays)
-  out = dict(man, sha256=release.sha256_file(path), ema_debiased=dict(
+  written = release.write_params(release.flatten_params(fixed), a.dst, set(man['bf16_leaves']))
+  release.write_manifest(dict(man, **written, ema_debiased=dict(
       source=os.path.abspath(a.src), source_sha256=man['sha256'], decay=decay, steps=int(man['steps']),
       init_share=decay ** int(man['steps']), init_seed=seed,
-      how='(ema - d^T p0) / (1 - d^T) on trained leaves; experiments/diagnostics/debias_ema.py'))
-  with open(os.path.join(a.dst, release.MANIFEST), 'w') as f:
-    json.dump(out, f, indent=1, sort_keys=True)
+      how='(ema - d^T p0) / (1 - d^T) on trained leaves; experiments/diagnostics/debias_ema.py')), a.dst)
   print(f'{a.src} -> {a.dst}: {stage}, decay {decay}, {man["steps"]} steps, init share '
         f'{decay ** int(man["steps"]):.3f} removed from {sum(jax.tree.leaves(trainable))} of '
         f'{len(jax.tree.leaves(trainable))} leaves')
