@@ -43,7 +43,7 @@ STEP_LIMIT = {
 MAX_ORACLE_STEPS = {
     'rearrange': 4, 'rearrange_then_restore': 8, 'same_texture': 2, 'same_shape': 2,
     'manipulate_old_neighbor': 2, 'pick_in_order_then_restore': 3,
-    'sweep_without_exceeding': 3, 'sweep_without_touching': 9,
+    'sweep_without_exceeding': 5, 'sweep_without_touching': 9,
 }
 # Extra primitives an L3-combo episode appends (stack or rotate).
 COMBO_EXTRA_STEPS = 1
