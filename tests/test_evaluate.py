@@ -207,3 +207,34 @@ def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
   png = tmp_path / 'l.png'
   assert report.main(['--loss_curves', str(tmp_path), '--loss_png', str(png)]) == 0
   assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_chain_modes_differ_only_in_what_each_step_starts_from():
+  """A freshly initialised residual planner predicts no change (E's output conv starts at zero), so each
+  subgoal is exactly its conditioning frame: the true x_k teacher-forced, x_0 again autoregressively."""
+  from cotdiff_jax.eval import chains as chainlib
+  from experiments.configs import model as model_configs
+  cfg = model_configs.model_config('tiny')
+  cfg.height, cfg.width = 16, 32
+  cfg.unet.update(base=8, mults=(1,), attn_levels=())
+  cfg.policy.update(conv_widths=(8, 8), conv_out=4, hidden=16)
+  assert cfg.diffusion.residual and cfg.diffusion.prediction == 'x0'
+  models = models_lib.make_models(cfg)
+  pp = jax.jit(models.init_planner)(jax.random.PRNGKey(0))
+  img, prompt = models.dummy_inputs(2)
+  frames = np.asarray(jax.random.randint(jax.random.PRNGKey(1), (2, 3) + img.shape[1:], 0, 256)).astype(np.uint8)
+  chain = dict(frames=frames, frame_valid=np.array([[True, True, True], [True, True, False]]),
+               prompt_tokens=prompt.tokens, prompt_img_ref=prompt.img_ref, prompt_mask=prompt.mask,
+               bank_images=prompt.bank_images, bank_mask=prompt.bank_mask)
+  keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  settings = planner_lib.PlannerSettings(steps=2)
+  tf = chainlib.generate(models, pp, chain, keys, 'teacher_forced', settings)
+  ar = chainlib.generate(models, pp, chain, keys, 'autoregressive', settings)
+  assert tf.shape == (2, 2) + img.shape[1:] and tf.dtype == np.uint8
+  np.testing.assert_array_equal(tf, frames[:, :2])
+  np.testing.assert_array_equal(ar, np.repeat(frames[:, :1], 2, 1))
+  gen, true = chainlib.pairs(tf, chain)
+  assert gen.shape[0] == true.shape[0] == 3  # episode 1 has no second step
+  np.testing.assert_array_equal(true, frames[:, 1:][chain['frame_valid'][:, 1:]])
+  with pytest.raises(ValueError, match='mode'):
+    chainlib.generate(models, pp, chain, keys, 'open_loop', settings)

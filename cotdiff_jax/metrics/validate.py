@@ -224,6 +224,22 @@ def build_nets(spec: dict):
   }
 
 
+def load_feature_fn(directory: str, image_shape: tuple | None = None):
+  """Only the frozen feature net (FID / KID need nothing else) -> (feature_fn, name, sha256).
+  image_shape (views, height, width) of the images it will see: refused when the net was trained on others."""
+  params, meta = load_frozen(directory, 'features')
+  e = meta.get('env_config') or {}
+  if image_shape is not None and e:
+    trained = (len(e['views']), e['height'], e['width'])
+    if tuple(image_shape) != trained:
+      raise ValueError(f'feature net in {directory!r} was trained on (views, height, width) {trained}, the '
+                       f'images here are {tuple(image_shape)}: train one at this size (experiments.train_metric_nets '
+                       '--height/--width)')
+  c = meta['config']
+  net = featlib.FeatureNet(tuple(c['widths']), c['feature_dim'])
+  return featlib.make_feature_fn(net, params), featlib.FEATURE_NAME, meta['sha256']
+
+
 def load_metric_nets(directory: str) -> dict:
   """Frozen nets -> dict(feature_fn, decode_fn, score_fn, names, checksums, meta); each checked."""
   out = {'checksums': {}, 'meta': {}}

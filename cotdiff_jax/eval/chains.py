@@ -1,0 +1,60 @@
+"""Subgoal chains generated over oracle episodes, for image fidelity (the paper's Table 3).
+
+Two ways to run the planner E over an oracle chain x_0..x_N (issue 5):
+  teacher_forced  subgoal k = E(x_0, x_k, P): every step starts from the true previous keyframe
+  autoregressive  subgoal k = E(x_0, x^_k, P), x^_0 = x_0: the whole chain from x_0, each step from the
+                  planner's own previous subgoal (what an open-loop robot would get)
+Generated subgoal k is compared with the true keyframe x_{k+1} wherever the oracle made step k.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cotdiff_jax import models as models_lib
+from cotdiff_jax import planner as planner_lib
+
+MODES = ('teacher_forced', 'autoregressive')
+
+
+def chain_prompt(chain: dict) -> models_lib.Prompt:
+  return models_lib.Prompt(tokens=jnp.asarray(chain['prompt_tokens']), img_ref=jnp.asarray(chain['prompt_img_ref']),
+                           mask=jnp.asarray(chain['prompt_mask']), bank_images=jnp.asarray(chain['bank_images']),
+                           bank_mask=jnp.asarray(chain['bank_mask']))
+
+
+def _sampler(models, settings: planner_lib.PlannerSettings, use_align: bool):
+  def run(pp, x0, cond, prompt, keys):
+    gen = planner_lib.sample_subgoal(models, pp, x0, cond, prompt, keys, settings, use_align=use_align)
+    return models_lib.to_uint8(gen)
+  return jax.jit(run)
+
+
+def generate(models, planner_params, chain: dict, keys, mode: str,
+             settings: planner_lib.PlannerSettings | None = None, use_align: bool = True) -> np.ndarray:
+  """u8 [B, N, V, H, W, 3]: subgoal k for each of the chain's N steps (keys [B], one per episode; step k
+  samples with fold_in(key, k), so both modes draw the same noise). Steps the oracle did not make are
+  generated too (they are masked out by `pairs`)."""
+  if mode not in MODES:
+    raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+  frames = np.asarray(chain['frames'])
+  n = frames.shape[1] - 1
+  sample = _sampler(models, settings or planner_lib.PlannerSettings(), use_align)
+  prompt = chain_prompt(chain)
+  x0 = jnp.asarray(frames[:, 0])
+  cond, out = x0, []
+  for k in range(n):
+    if mode == 'teacher_forced':
+      cond = jnp.asarray(frames[:, k])
+    step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
+    gen = sample(planner_params, x0, cond, prompt, step_keys)
+    out.append(np.asarray(gen))
+    cond = gen
+  return np.stack(out, 1)
+
+
+def pairs(generated: np.ndarray, chain: dict) -> tuple[np.ndarray, np.ndarray]:
+  """(generated, true) keyframes of the steps the oracle made: u8 [M, V, H, W, 3] each."""
+  valid = np.asarray(chain['frame_valid'])[:, 1:].astype(bool)
+  return generated[valid], np.asarray(chain['frames'])[:, 1:][valid]

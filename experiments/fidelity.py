@@ -1,0 +1,109 @@
+"""Image fidelity of generated subgoal chains (the paper's Table 3): FID and KID of E's subgoals against
+the oracle's keyframes of the same eval episodes, per task family, teacher-forced and autoregressive
+(cotdiff_jax/eval/chains.py says what each means; only the second is what a robot planning from x_0 gets).
+
+  python -m experiments.fidelity --config=experiments/configs/eval.py:gpu --ckpt_dir releases/gpu_h100 \
+      --task all --episodes 64 --metric_nets runs/metric_nets --json results/fidelity.json
+
+Features: the benchmark-trained feature net of `experiments.train_metric_nets` (--metric_nets), or
+Inception-v3 when --inception names a weights file (.npz, see cotdiff_jax/metrics/features.py); every
+output names which. --method susie drops the alignment tokens (the SuSIE-style rows). Sample counts are
+printed and written beside every figure: FID is biased at small n, so compare rows only at equal n.
+"""
+from __future__ import annotations
+
+import json
+import warnings
+
+from absl import app, flags
+
+from cotdiff_jax import eval as evallib
+from experiments import cli
+
+_CONFIG = cli.define_config('eval')
+_TASK = flags.DEFINE_string('task', None, "task, comma list, family or 'all'")
+_EPISODES = flags.DEFINE_integer('episodes', None, 'eval episodes per task')
+_SEED = flags.DEFINE_integer('seed', 0, 'evaluation seed (eval split)')
+_BATCH = flags.DEFINE_integer('batch', None, 'episodes per batch')
+_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with a diffusion stage')
+_METHOD = flags.DEFINE_enum('method', 'cotdiff', ['cotdiff', 'susie'], 'with or without the alignment tokens')
+_STEPS = flags.DEFINE_integer('ddim_steps', None, 'DDIM steps per subgoal (0 = model config)')
+_METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (feature net)')
+_INCEPTION = flags.DEFINE_string('inception', None, 'Inception-v3 weights .npz (instead of the feature net)')
+_JSON = flags.DEFINE_string('json', None, 'write the results here')
+
+
+def fid_row(feature_fn, generated, true) -> dict:
+  from cotdiff_jax.metrics import fid as fidlib
+  fg, fr = feature_fn(generated), feature_fn(true)
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore')
+    fid, n1, n2 = fidlib.fid_from_features(fg, fr)
+  kid, kid_std, size = fidlib.kid_from_features(fg, fr, num_subsets=50, subset_size=min(n1, n2, 1000))
+  return dict(fid=fid, kid=kid, kid_std=kid_std, kid_subset=size, n_generated=n1, n_reference=n2)
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _BATCH.value, 'planner.steps': _STEPS.value,
+                            'workdir': _CKPT.value, 'metric_nets': _METRIC_NETS.value})
+  if _TASK.value:
+    c.tasks = evallib.parse_tasks(_TASK.value)
+  if not (c.metric_nets or _INCEPTION.value):
+    raise app.UsageError('fidelity needs features: --metric_nets DIR (python -m experiments.train_metric_nets) '
+                         'or --inception WEIGHTS.npz')
+  from experiments.configs import eval as eval_configs
+  eval_configs.validate(c)
+  import jax
+  import numpy as np
+  from cotdiff_jax.eval import chains as chainlib
+  from cotdiff_jax.metrics import features as featlib
+  from envs import rollout
+  from envs.tabletop import config as envcfg
+  models, params, prov = evallib.load_everything(c, ('planner',))
+  if prov['planner']['source'] == 'fresh':
+    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
+  if _INCEPTION.value:
+    feature_fn, feature_name, checksum = featlib.make_inception_feature_fn(_INCEPTION.value), featlib.INCEPTION_NAME, ''
+  else:
+    from cotdiff_jax.metrics import validate as validate_lib
+    feature_fn, feature_name, checksum = validate_lib.load_feature_fn(
+        c.metric_nets, (len(models.cfg.views), models.cfg.height, models.cfg.width))
+  settings = evallib.settings_from_config(c)
+  pools = {}
+  for task in c.tasks:
+    env = eval_configs.make_eval_env(c, task, c.level)
+    run = rollout.make_rollout_fn(env)
+    fam = envcfg.FAMILY_OF_TASK[task]
+    for start in range(0, c.episodes, c.batch):
+      n = min(c.batch, c.episodes - start)
+      chain = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, start, n)))
+      keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(_SEED.value), i))(np.arange(start, start + n))
+      for mode in chainlib.MODES:
+        gen = chainlib.generate(models, params['planner'], chain, keys, mode, settings,
+                                use_align=_METHOD.value == 'cotdiff')
+        g, t = chainlib.pairs(gen, chain)
+        pools.setdefault((fam, mode), ([], []))
+        pools[(fam, mode)][0].append(g)
+        pools[(fam, mode)][1].append(t)
+    print(f'[fidelity] {task}: {c.episodes} episodes generated', flush=True)
+  rows = []
+  for (fam, mode), (gs, ts) in sorted(pools.items()):
+    rows.append(dict(family=fam, mode=mode, **fid_row(feature_fn, np.concatenate(gs), np.concatenate(ts))))
+  print(f'| family | mode | FID | KID (± std) | n generated / n reference |   features: {feature_name}')
+  for r in rows:
+    print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {r['kid']:.4f} ± {r['kid_std']:.4f} | "
+          f"{r['n_generated']} / {r['n_reference']} |")
+  if _JSON.value:
+    out = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
+           'method': _METHOD.value, 'level': c.level, 'split': 'eval', 'eval_seed': _SEED.value,
+           'tasks': list(c.tasks), 'episodes_per_task': c.episodes, 'features': feature_name,
+           'features_sha256': checksum, 'planner': evallib.settings_dict(settings.resolve(models.cfg)),
+           'model': prov['planner'], 'rows': rows}
+    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
+    print(f'wrote {_JSON.value}')
+
+
+if __name__ == '__main__':
+  app.run(main)
