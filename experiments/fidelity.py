@@ -13,7 +13,6 @@ printed and written beside every figure: FID is biased at small n, so compare ro
 from __future__ import annotations
 
 import json
-import warnings
 
 from absl import app, flags
 
@@ -33,16 +32,6 @@ _INCEPTION = flags.DEFINE_string('inception', None, 'Inception-v3 weights .npz (
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
 
 
-def fid_row(feature_fn, generated, true) -> dict:
-  from cotdiff_jax.metrics import fid as fidlib
-  fg, fr = feature_fn(generated), feature_fn(true)
-  with warnings.catch_warnings():
-    warnings.simplefilter('ignore')
-    fid, n1, n2 = fidlib.fid_from_features(fg, fr)
-  kid, kid_std, size = fidlib.kid_from_features(fg, fr, num_subsets=50, subset_size=min(n1, n2, 1000))
-  return dict(fid=fid, kid=kid, kid_std=kid_std, kid_subset=size, n_generated=n1, n_reference=n2)
-
-
 def main(argv):
   del argv
   c = _CONFIG.value
@@ -58,7 +47,7 @@ def main(argv):
   import jax
   import numpy as np
   from cotdiff_jax.eval import chains as chainlib
-  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import features as featlib, fid as fidlib
   from envs import rollout
   from envs.tabletop import config as envcfg
   models, params, prov = evallib.load_everything(c, ('planner',))
@@ -71,6 +60,7 @@ def main(argv):
     feature_fn, feature_name, checksum = validate_lib.load_feature_fn(
         c.metric_nets, (len(models.cfg.views), models.cfg.height, models.cfg.width))
   settings = evallib.settings_from_config(c)
+  generate = chainlib.make_generator(models, settings, use_align=_METHOD.value == 'cotdiff')
   pools = {}
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
@@ -81,16 +71,15 @@ def main(argv):
       chain = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, start, n)))
       keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(_SEED.value), i))(np.arange(start, start + n))
       for mode in chainlib.MODES:
-        gen = chainlib.generate(models, params['planner'], chain, keys, mode, settings,
-                                use_align=_METHOD.value == 'cotdiff')
-        g, t = chainlib.pairs(gen, chain)
+        g, t = chainlib.pairs(generate(params['planner'], chain, keys, mode), chain)
         pools.setdefault((fam, mode), ([], []))
         pools[(fam, mode)][0].append(g)
         pools[(fam, mode)][1].append(t)
     print(f'[fidelity] {task}: {c.episodes} episodes generated', flush=True)
   rows = []
   for (fam, mode), (gs, ts) in sorted(pools.items()):
-    rows.append(dict(family=fam, mode=mode, **fid_row(feature_fn, np.concatenate(gs), np.concatenate(ts))))
+    rows.append(dict(family=fam, mode=mode,
+                     **fidlib.fid_and_kid(feature_fn(np.concatenate(gs)), feature_fn(np.concatenate(ts)))))
   print(f'| family | mode | FID | KID (± std) | n generated / n reference |   features: {feature_name}')
   for r in rows:
     print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {r['kid']:.4f} ± {r['kid_std']:.4f} | "

@@ -160,14 +160,11 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
     g, r = np.concatenate(gen[key]), np.concatenate(ref[key])
     if min(len(g), len(r)) < 4:
       continue
-    fg, fr = nets['feature_fn'](g), nets['feature_fn'](r)
-    with warnings.catch_warnings():
-      warnings.simplefilter('ignore')
-      fid, n1, n2 = fidlib.fid_from_features(fg, fr)
-    kid, kid_std, size = fidlib.kid_from_features(fg, fr, num_subsets=50, subset_size=min(len(g), len(r), 1000))
+    f = fidlib.fid_and_kid(nets['feature_fn'](g), nets['feature_fn'](r))
     m = np.concatenate(ground[key]) if key in ground else np.zeros(0, bool)
-    rows.append(dict(method=key[0], family=key[1], fid=fid, n_gen=n1, n_ref=n2, kid=kid, kid_std=kid_std,
-                     kid_subset=size, grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
+    rows.append(dict(method=key[0], family=key[1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
+                     kid=f['kid'], kid_std=f['kid_std'], kid_subset=f['kid_subset'],
+                     grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
   mean_curves = {}
   for method, parts in curves.items():
     width = max(p.shape[1] for p in parts)

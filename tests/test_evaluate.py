@@ -227,9 +227,9 @@ def test_chain_modes_differ_only_in_what_each_step_starts_from():
                prompt_tokens=prompt.tokens, prompt_img_ref=prompt.img_ref, prompt_mask=prompt.mask,
                bank_images=prompt.bank_images, bank_mask=prompt.bank_mask)
   keys = jax.random.split(jax.random.PRNGKey(2), 2)
-  settings = planner_lib.PlannerSettings(steps=2)
-  tf = chainlib.generate(models, pp, chain, keys, 'teacher_forced', settings)
-  ar = chainlib.generate(models, pp, chain, keys, 'autoregressive', settings)
+  generate = chainlib.make_generator(models, planner_lib.PlannerSettings(steps=2))
+  tf = generate(pp, chain, keys, 'teacher_forced')
+  ar = generate(pp, chain, keys, 'autoregressive')
   assert tf.shape == (2, 2) + img.shape[1:] and tf.dtype == np.uint8
   np.testing.assert_array_equal(tf, frames[:, :2])
   np.testing.assert_array_equal(ar, np.repeat(frames[:, :1], 2, 1))
@@ -237,4 +237,4 @@ def test_chain_modes_differ_only_in_what_each_step_starts_from():
   assert gen.shape[0] == true.shape[0] == 3  # episode 1 has no second step
   np.testing.assert_array_equal(true, frames[:, 1:][chain['frame_valid'][:, 1:]])
   with pytest.raises(ValueError, match='mode'):
-    chainlib.generate(models, pp, chain, keys, 'open_loop', settings)
+    generate(pp, chain, keys, 'open_loop')

@@ -18,40 +18,33 @@ from cotdiff_jax import planner as planner_lib
 MODES = ('teacher_forced', 'autoregressive')
 
 
-def chain_prompt(chain: dict) -> models_lib.Prompt:
-  return models_lib.Prompt(tokens=jnp.asarray(chain['prompt_tokens']), img_ref=jnp.asarray(chain['prompt_img_ref']),
-                           mask=jnp.asarray(chain['prompt_mask']), bank_images=jnp.asarray(chain['bank_images']),
-                           bank_mask=jnp.asarray(chain['bank_mask']))
+def make_generator(models, settings: planner_lib.PlannerSettings | None = None, use_align: bool = True):
+  """generate(planner_params, chain, keys, mode) -> u8 [B, N, V, H, W, 3]: subgoal k for each of the
+  chain's N steps (keys [B], one per episode; step k samples with fold_in(key, k), so both modes draw the
+  same noise). Steps the oracle did not make are generated too (`pairs` masks them out). The sampler is
+  compiled once per generator and chain shape, however many batches and modes it serves."""
+  settings = settings or planner_lib.PlannerSettings()
 
-
-def _sampler(models, settings: planner_lib.PlannerSettings, use_align: bool):
-  def run(pp, x0, cond, prompt, keys):
+  @jax.jit
+  def sample(pp, x0, cond, prompt, keys):
     gen = planner_lib.sample_subgoal(models, pp, x0, cond, prompt, keys, settings, use_align=use_align)
     return models_lib.to_uint8(gen)
-  return jax.jit(run)
 
-
-def generate(models, planner_params, chain: dict, keys, mode: str,
-             settings: planner_lib.PlannerSettings | None = None, use_align: bool = True) -> np.ndarray:
-  """u8 [B, N, V, H, W, 3]: subgoal k for each of the chain's N steps (keys [B], one per episode; step k
-  samples with fold_in(key, k), so both modes draw the same noise). Steps the oracle did not make are
-  generated too (they are masked out by `pairs`)."""
-  if mode not in MODES:
-    raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
-  frames = np.asarray(chain['frames'])
-  n = frames.shape[1] - 1
-  sample = _sampler(models, settings or planner_lib.PlannerSettings(), use_align)
-  prompt = chain_prompt(chain)
-  x0 = jnp.asarray(frames[:, 0])
-  cond, out = x0, []
-  for k in range(n):
-    if mode == 'teacher_forced':
-      cond = jnp.asarray(frames[:, k])
-    step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
-    gen = sample(planner_params, x0, cond, prompt, step_keys)
-    out.append(np.asarray(gen))
-    cond = gen
-  return np.stack(out, 1)
+  def generate(planner_params, chain: dict, keys, mode: str) -> np.ndarray:
+    if mode not in MODES:
+      raise ValueError(f'mode must be one of {MODES}, got {mode!r}')
+    frames = np.asarray(chain['frames'])
+    prompt = models_lib.Prompt.from_batch(chain)
+    x0 = jnp.asarray(frames[:, 0])
+    cond, out = x0, []
+    for k in range(frames.shape[1] - 1):
+      if mode == 'teacher_forced':
+        cond = jnp.asarray(frames[:, k])
+      step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
+      cond = sample(planner_params, x0, cond, prompt, step_keys)
+      out.append(np.asarray(cond))
+    return np.stack(out, 1)
+  return generate
 
 
 def pairs(generated: np.ndarray, chain: dict) -> tuple[np.ndarray, np.ndarray]:

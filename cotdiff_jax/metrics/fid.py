@@ -106,6 +106,17 @@ def kid_from_features(features1, features2, num_subsets: int = 100, subset_size:
   return float(np.mean(vals)), float(np.std(vals)), size
 
 
+def fid_and_kid(features_gen, features_ref, num_subsets: int = 50, subset_size: int = 1000) -> dict:
+  """FID and KID of one generated set against its reference, with both sample counts: what a fidelity
+  table row needs. The small-n FID warning is silenced because KID is always reported beside it."""
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore')
+    fid, n_gen, n_ref = fid_from_features(features_gen, features_ref)
+  kid, kid_std, size = kid_from_features(features_gen, features_ref, num_subsets=num_subsets,
+                                         subset_size=subset_size)
+  return dict(fid=fid, kid=kid, kid_std=kid_std, kid_subset=size, n_generated=n_gen, n_reference=n_ref)
+
+
 def _as_features(f) -> np.ndarray:
   f = np.asarray(f, np.float64)
   if f.ndim != 2:

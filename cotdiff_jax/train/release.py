@@ -84,13 +84,14 @@ def write_params(flat: dict, out_dir: str, bf16_leaves: set) -> dict:
   """params.npz of a flat {path: array} tree, atomically (a reader never sees half a file); float leaves
   as float32, those named in bf16_leaves as bfloat16 bit patterns. -> the manifest's sha256, bf16_leaves
   and num_params."""
-  arrays = {}
+  arrays, as_bf16 = {}, []
   for k, v in flat.items():
     v = np.asarray(v)
     if np.issubdtype(v.dtype, np.floating):
       v = v.astype(np.float32)
       if k in bf16_leaves:
         v = v.astype(ml_dtypes.bfloat16).view(np.uint16)
+        as_bf16.append(k)
     arrays[k] = v
   os.makedirs(out_dir, exist_ok=True)
   path = os.path.join(out_dir, PARAMS_FILE)
@@ -98,7 +99,7 @@ def write_params(flat: dict, out_dir: str, bf16_leaves: set) -> dict:
   with open(tmp, 'wb') as f:
     np.savez(f, **arrays)
   os.replace(tmp, path)
-  return dict(sha256=sha256_file(path), bf16_leaves=sorted(set(bf16_leaves) & set(arrays)),
+  return dict(sha256=sha256_file(path), bf16_leaves=sorted(as_bf16),
               num_params=int(sum(a.size for a in arrays.values())))
 
 

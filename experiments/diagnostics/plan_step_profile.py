@@ -25,17 +25,14 @@ def unet(p, x, cf, cn):
   return models.unet_apply(p, x, jnp.full((B,), 500), cf, cn.z_align, cn.prompt_tokens, cn.prompt_mask, 0)
 un = jax.jit(unet)
 x = jnp.zeros(img.shape, jnp.float32)
-for name, f in [('S (condition)', lambda: cond(pp, img, img, prompt)), ('F (policy)', lambda: pol(fp, img, img)),
-                ('E (one UNet pass)', lambda: un(pp, x, img, cnd))]:
-  jax.block_until_ready(f())
-  t = time.perf_counter(); n = 3
-  for _ in range(n): jax.block_until_ready(f())
-  print(f'{name}: {(time.perf_counter() - t) / n:.3f} s at batch {B}', flush=True)
 from cotdiff_jax.models import Planner
 enc = jax.jit(lambda p, pr: models.encode_prompt(p, pr))
 ptok, pmask = enc(pp, prompt)
 al = jax.jit(lambda p, a, b, t, m: models._apply(p, a, b, t, m, method=Planner.align_tokens))
-for name, f in [('encode_prompt', lambda: enc(pp, prompt)), ('align_tokens', lambda: al(pp, img, img, ptok, pmask))]:
+parts = [('S (condition)', lambda: cond(pp, img, img, prompt)), ('F (policy)', lambda: pol(fp, img, img)),
+         ('E (one UNet pass)', lambda: un(pp, x, img, cnd)), ('encode_prompt', lambda: enc(pp, prompt)),
+         ('align_tokens', lambda: al(pp, img, img, ptok, pmask))]
+for name, f in parts:
   jax.block_until_ready(f())
   t = time.perf_counter(); n = 3
   for _ in range(n): jax.block_until_ready(f())
