@@ -8,6 +8,8 @@ Planner (V, prompt encoder, S, D, E share one parameter tree; the top-level keys
 optimiser can freeze or re-weight them with optax.multi_transform):
     models.encode_prompt(pp, prompt) -> (prompt_tokens [B, L, D], prompt_mask bool [B, L])
     models.condition(pp, x0, xi, prompt) -> Condition(z_align, prompt_tokens, prompt_mask)
+    models.episode_context(pp, x0, prompt) -> EpisodeContext(v0, prompt_tokens, prompt_mask), reused by
+        models.condition(pp, None, xi, None, context) at every plan step of an episode
     models.align_apply(pp, x0, xi, prompt) -> z_align [B, Na, D]        (Na = V*h*w)
     models.mask_logits(pp, z_align) -> f32 [B, V, h, w]
     models.unet_apply(pp, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
@@ -66,6 +68,15 @@ def pad_prompt(tokens, img_ref, mask, length: int):
 
 
 @struct.dataclass
+class EpisodeContext:
+  """What the planner's condition computes from x_0 and the prompt alone, once per episode: the closed
+  loop re-plans from the same (x_0, P) at every step, and these are most of S's cost (docs/benchmarks.md)."""
+  v0: jax.Array             # V(x_0) [B, Na, D]
+  prompt_tokens: jax.Array  # [B, L, D]
+  prompt_mask: jax.Array    # bool [B, L]
+
+
+@struct.dataclass
 class Condition:
   z_align: jax.Array        # [B, Na, D]
   prompt_tokens: jax.Array  # [B, L, D]
@@ -99,6 +110,12 @@ class Planner(nn.Module):
 
   def align_tokens(self, x0, xi, ptok, pmask):
     return self.align(self.vision(x0), self.vision(xi), ptok, pmask)
+
+  def vision_tokens(self, images):
+    return self.vision(images)
+
+  def align_from_reference(self, v0, xi, ptok, pmask):
+    return self.align(v0, self.vision(xi), ptok, pmask)
 
   def mask_logits(self, z_align):
     return self.mask_head(z_align)
@@ -180,9 +197,35 @@ class Models:
                       prompt.bank_mask, method=Planner.encode_prompt)
     return tok, prompt.mask
 
-  def condition(self, params, x0, xi, prompt: Prompt) -> Condition:
+  def episode_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
     ptok, pmask = self.encode_prompt(params, prompt)
-    za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
+    v0 = self._apply(params, x0, method=Planner.vision_tokens)
+    return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask)
+
+  def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
+                ) -> Condition:
+    """S's condition; with `context` (episode_context of the same x0 and prompt) x0 and prompt are not
+    re-encoded, and the result is the same."""
+    if context is None:
+      ptok, pmask = self.encode_prompt(params, prompt)
+      za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
+    else:
+      ptok, pmask = context.prompt_tokens, context.prompt_mask
+      chex.assert_axis_dimension(context.v0, 0, xi.shape[0])
+      za = self._apply(params, context.v0, xi, ptok, pmask, method=Planner.align_from_reference)
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask)
+
+  def condition_without_align(self, params, xi, prompt: Prompt | None,
+                              context: EpisodeContext | None = None) -> Condition:
+    """The condition with S's tokens zeroed (SuSIE-style rows): S is not run. Zeros, not S's output,
+    though the UNet masks them out anyway, so the result cannot depend on S."""
+    if context is None:
+      ptok, pmask = self.encode_prompt(params, prompt)
+    else:
+      ptok, pmask = context.prompt_tokens, context.prompt_mask
+    c = self.cfg
+    h, w = vision.patch_grid(c.height, c.width, c.vision.patch)
+    za = jnp.zeros((xi.shape[0], len(c.views) * h * w, c.token_width), layers.compute_dtype(c.dtype))
     return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask)
 
   def align_apply(self, params, x0, xi, prompt: Prompt):

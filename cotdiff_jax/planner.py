@@ -2,7 +2,8 @@
 
     loop = make_closed_loop(env, models, method, PlannerSettings(steps=10))
     states = loop.reset(keys)                                   # keys [B] = env.episode_key(...)
-    plan = loop.plan(params, states, x0, step_keys)             # one plan step for the whole batch
+    context = loop.prepare(params, states, x0)                  # V(x_0), encoded prompt: once per episode
+    plan = loop.plan(params, states, x0, step_keys, context)    # one plan step for the whole batch
     states = loop.step(states, plan['action'])
 
 Methods (the rows of the paper's Tables 1-2):
@@ -69,15 +70,18 @@ def guidance_patterns(levels, use_align: bool) -> np.ndarray:
 
 
 def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: PlannerSettings,
-                   use_align: bool = True):
-  """f32 [B, V, H, W, 3] in [-1, 1]: guided DDIM from per-episode noise (keys [B])."""
+                   use_align: bool = True, context: models_lib.EpisodeContext | None = None):
+  """f32 [B, V, H, W, 3] in [-1, 1]: guided DDIM from per-episode noise (keys [B]).
+
+  context: models.episode_context(planner_params, x0, prompt), computed once per episode (the closed
+  loop); the sample is the same as without it. Without alignment (SuSIE-style) S is not run at all."""
   s = settings.resolve(models.cfg)
   chex.assert_equal_shape([x0, xi])
   chex.assert_axis_dimension(keys, 0, xi.shape[0])
-  cond = models.condition(planner_params, x0, xi, prompt)
-  if not use_align:
-    # Masked out of the UNet's context anyway; zeros make that independent of S's (unused) output.
-    cond = cond.replace(z_align=jnp.zeros_like(cond.z_align))
+  if use_align:
+    cond = models.condition(planner_params, x0, xi, prompt, context)
+  else:
+    cond = models.condition_without_align(planner_params, xi, prompt, context)
   patterns, weights = guidance_patterns(s.levels, use_align), np.asarray(s.weights, np.float32)
   if np.all(weights == 1.0):
     # All weights 1: the guided sum telescopes to the conditional pass alone, so run only that one.
@@ -138,20 +142,37 @@ class ClosedLoop:
   def _act(self):
     return jax.jit(self._act_fn)
 
-  def plan(self, params, states, x0, keys):
+  @property
+  def uses_context(self) -> bool:
+    """Whether plan() takes an episode context: the methods that sample from one fixed (x_0, prompt)."""
+    return self.method in ('cotdiff', 'susie')
+
+  @functools.cached_property
+  def _prepare(self):
+    return jax.jit(lambda pp, states, x0: self.models.episode_context(pp, x0, episode_prompt(states)))
+
+  def prepare(self, params, states, x0):
+    """The episode context of a freshly reset batch (None for methods that have none): V(x_0) and the
+    encoded prompt, which every plan step of the episode would otherwise recompute."""
+    if not self.uses_context:
+      return None
+    return self._prepare(params['planner'], states, x0)
+
+  def plan(self, params, states, x0, keys, context=None):
     """One plan step for the batch -> {'action' f32 [B, 6], 'subgoal' u8 [B, V, H, W, 3],
     'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target'}.
 
+    context: prepare()'s output for this batch, or None (then recomputed here; same result).
     oracle_subgoal simulates the oracle's primitive with the same compiled env step the loop uses
     (one physics compile, not two); the other methods are one jitted call."""
     if self.method != 'oracle_subgoal':
-      return self._act(params, states, x0, keys, None)
+      return self._act(params, states, x0, keys, None, context)
     oracle_action = self._oracle_action(states)
     sim = self.step(states, oracle_action)
-    out = self._act(params, states, x0, keys, sim.obs['rgb'])
+    out = self._act(params, states, x0, keys, sim.obs['rgb'], None)
     return dict(out, target_pos=self.obj_pos(sim), oracle_action=oracle_action, has_target=True)
 
-  def _act_fn(self, params, states, x0, keys, subgoal):
+  def _act_fn(self, params, states, x0, keys, subgoal, context):
     env, m, method = self.env, self.models, self.method
     obs = states.obs['rgb']
     b = obs.shape[0]
@@ -168,7 +189,8 @@ class ClosedLoop:
       else:
         prompt = episode_prompt(states)
       gen = sample_subgoal(m, params['planner'], x0, obs, prompt, keys, self.settings,
-                           use_align=(method == 'cotdiff'))
+                           use_align=(method == 'cotdiff'),
+                           context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
     action = m.decode(m.policy_apply(params['policy'], obs, subgoal))
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}

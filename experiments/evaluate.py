@@ -65,7 +65,8 @@ def main(argv):
   base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
           'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval', 'tasks': list(c.tasks),
           'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,
-          'views': list(models.cfg.views), 'models': {w: prov[w] for w in needed},
+          'views': list(models.cfg.views), 'compute_dtype': models.cfg.dtype,
+          'models': {w: prov[w] for w in needed},
           'train_seeds': {w: {'seed': prov[w].get('train_seed'), 'data_seed': (prov[w].get('data') or {}).get('seed')}
                           if prov[w]['source'] != 'fresh' else 'n/a (fresh weights)' for w in needed},
           'reach_error_note': ('object positions after the step vs. the simulated subgoal (m)'

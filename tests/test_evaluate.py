@@ -154,14 +154,18 @@ def test_sweep_and_task_parsing():
     evallib.parse_tasks('nope')
 
 
-def test_unit_guidance_weights_run_one_pass_with_the_same_result():
+@pytest.fixture(scope='module')
+def small_planner():
   from experiments.configs import model as model_configs
   cfg = model_configs.model_config('tiny')
   cfg.height, cfg.width = 16, 32
   cfg.unet.update(base=8, mults=(1,), attn_levels=())
-  cfg.policy.update(conv_widths=(8, 8), conv_out=4, hidden=16)
   models = models_lib.make_models(cfg)
-  pp = jax.jit(models.init_planner)(jax.random.PRNGKey(0))
+  return cfg, models, jax.jit(models.init_planner)(jax.random.PRNGKey(0))
+
+
+def test_unit_guidance_weights_run_one_pass_with_the_same_result(small_planner):
+  cfg, models, pp = small_planner
   img, prompt = models.dummy_inputs(2)
   img = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
   keys = jax.random.split(jax.random.PRNGKey(2), 2)
@@ -181,6 +185,41 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result():
     return targets.decode(out, img, targets.is_residual(cfg.diffusion))
   full = full(pp)
   np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)
+
+
+def test_episode_context_gives_the_same_subgoals_as_recomputing_it(small_planner):
+  """The closed loop encodes x_0 and the prompt once per episode (loop.prepare); sampling from that
+  context must equal sampling from scratch, and the SuSIE path (S skipped) must equal S's tokens zeroed."""
+  cfg, models, pp = small_planner
+  # A fresh residual E returns x_i whatever the condition (its output conv starts at zero): perturb
+  # every weight so the sample depends on S and the prompt.
+  @jax.jit
+  def perturb(pp):
+    leaves, tree = jax.tree.flatten(pp)
+    ks = jax.random.split(jax.random.PRNGKey(5), len(leaves))
+    return jax.tree.unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, ks)])
+  pp = perturb(pp)
+  img, prompt = models.dummy_inputs(2)
+  x0 = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
+  xi = jax.random.randint(jax.random.PRNGKey(3), img.shape, 0, 255).astype(np.uint8)
+  prompt = prompt.replace(bank_images=jax.random.randint(jax.random.PRNGKey(4), prompt.bank_images.shape,
+                                                         0, 255).astype(np.uint8))
+  keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  # Unit weights: one UNet pass per step (the context is independent of guidance), a quicker compile.
+  st = planner_lib.PlannerSettings(steps=1, weights=(1.0, 1.0))
+  ctx = jax.jit(models.episode_context)(pp, x0, prompt)
+  for use_align in (True, False):
+    sample = jax.jit(lambda pp, c: planner_lib.sample_subgoal(models, pp, x0, xi, prompt, keys, st,
+                                                              use_align=use_align, context=c))
+    scratch, cached = np.asarray(sample(pp, None)), np.asarray(sample(pp, ctx))
+    np.testing.assert_allclose(cached, scratch, atol=1e-5)
+    assert np.abs(scratch - ((np.asarray(xi) / 127.5) - 1.0)).max() > 1e-2   # the condition mattered
+  full = jax.jit(models.condition)(pp, x0, xi, prompt)
+  from_ctx = jax.jit(lambda pp, c: models.condition(pp, None, xi, None, c))(pp, ctx)
+  np.testing.assert_allclose(np.asarray(from_ctx.z_align), np.asarray(full.z_align), atol=1e-5)
+  zeroed = jax.jit(models.condition_without_align)(pp, xi, prompt)
+  assert zeroed.z_align.shape == full.z_align.shape and zeroed.z_align.dtype == full.z_align.dtype
+  assert not np.any(np.asarray(zeroed.z_align))
 
 
 def test_plain_flags_set_to_equal_values_all_apply():

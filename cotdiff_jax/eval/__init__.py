@@ -123,6 +123,9 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
                        f'{tuple(model_cfg.views)}: train single-view models to evaluate single-view')
     model_cfg.views = views
   model_cfg.views = tuple(model_cfg.views)
+  from experiments.configs import eval as eval_configs
+  model_cfg.dtype = eval_configs.resolve_compute_dtype(c.get('compute_dtype', 'auto'), model_cfg.dtype,
+                                                       jax.default_backend())
   models = models_lib.make_models(model_cfg)
   params, prov = {}, {}
   for which, (d, p, meta) in loaded.items():

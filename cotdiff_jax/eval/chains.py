@@ -25,9 +25,12 @@ def make_generator(models, settings: planner_lib.PlannerSettings | None = None, 
   compiled once per generator and chain shape, however many batches and modes it serves."""
   settings = settings or planner_lib.PlannerSettings()
 
+  context = jax.jit(models.episode_context)
+
   @jax.jit
-  def sample(pp, x0, cond, prompt, keys):
-    gen = planner_lib.sample_subgoal(models, pp, x0, cond, prompt, keys, settings, use_align=use_align)
+  def sample(pp, x0, cond, ctx, keys):
+    gen = planner_lib.sample_subgoal(models, pp, x0, cond, None, keys, settings, use_align=use_align,
+                                     context=ctx)
     return models_lib.to_uint8(gen)
 
   def generate(planner_params, chain: dict, keys, mode: str) -> np.ndarray:
@@ -36,12 +39,13 @@ def make_generator(models, settings: planner_lib.PlannerSettings | None = None, 
     frames = np.asarray(chain['frames'])
     prompt = models_lib.Prompt.from_batch(chain)
     x0 = jnp.asarray(frames[:, 0])
+    ctx = context(planner_params, x0, prompt)   # x_0 and the prompt are the whole chain's
     cond, out = x0, []
     for k in range(frames.shape[1] - 1):
       if mode == 'teacher_forced':
         cond = jnp.asarray(frames[:, k])
       step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
-      cond = sample(planner_params, x0, cond, prompt, step_keys)
+      cond = sample(planner_params, x0, cond, ctx, step_keys)
       out.append(np.asarray(cond))
     return np.stack(out, 1)
   return generate

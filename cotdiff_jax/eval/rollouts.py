@@ -7,7 +7,8 @@ task's step limit, stopping early once all of its episodes are done; steps after
 recorded as invalid with the last observation repeated, so records do not depend on the batching.
 
 Returned arrays (leading axis = episodes, T = env.step_limit) are those of docs/evaluation.md, plus
-'plan_seconds' (wall time of each timed plan call, compile excluded) in the timing dict.
+'plan_seconds' (wall time of each timed plan call, compile excluded) and 'prepare_seconds' (the
+once-per-episode encoding of x_0 and the prompt, loop.prepare) in the timing dict.
 """
 from __future__ import annotations
 
@@ -44,13 +45,19 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
   obs = [np.asarray(x0)]
   subgoals, actions, valid, clipped, refused, reach = [], [], [], [], [], []
   positions = [np.asarray(loop.obj_pos(states))]
+  t0 = time.perf_counter()
+  context = loop.prepare(params, states, x0)
+  if context is not None:
+    jax.block_until_ready(context)
+    if timing is not None:
+      timing.setdefault('prepare_seconds', []).append(time.perf_counter() - t0)
   for t in range(T):
     done = np.asarray(states.done)
     if done.all():
       break
     pos_before = loop.obj_pos(states)
     t0 = time.perf_counter()
-    plan = loop.plan(params, states, x0, _step_keys(keys, t))
+    plan = loop.plan(params, states, x0, _step_keys(keys, t), context)
     jax.block_until_ready(plan['action'])
     if timing is not None:
       timing.setdefault('plan_seconds', []).append(time.perf_counter() - t0)
@@ -164,8 +171,10 @@ def timing_summary(timing: dict) -> dict:
     eps, src = float(b / (np.mean(first_iters[1:]) * len(first_iters))), 'first batch, steps after the first'
   else:
     eps, src = float('nan'), 'n/a'
+  prep = timing.get('prepare_seconds', [])
   return {
       'batch': b,
+      'prepare_seconds_mean': float(np.mean(prep)) if prep else float('nan'),
       'plan_step_seconds_mean': float(np.mean(plan)) if plan else float('nan'),
       'plan_step_seconds_per_episode': float(np.mean(plan)) / b if plan else float('nan'),
       'warm_batches': len(batches),

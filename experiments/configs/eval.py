@@ -16,6 +16,14 @@ from envs.tabletop import config as envcfg
 from experiments.configs import model as model_configs
 
 PRESETS = ('tiny', 'gpu')
+COMPUTE_DTYPES = ('auto', 'float32', 'bfloat16')
+
+
+def resolve_compute_dtype(name: str, model_dtype: str, backend: str) -> str:
+  """The dtype models compute in at evaluation (eval config compute_dtype)."""
+  if name != 'auto':
+    return name
+  return 'float32' if backend == 'cpu' else model_dtype
 
 
 def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
@@ -44,6 +52,9 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.record_images = True
   c.metric_nets = ''            # experiments.train_metric_nets dir: the probe gives generated subgoals' reach error
   c.init_seed = 0               # seed of fresh weights when a checkpoint is missing
+  # Compute dtype of every model: 'auto' = float32 on a CPU (XLA's CPU bf16 matmuls are emulated: the
+  # planner's prompt encoder ran 1.9x slower in bf16, docs/benchmarks.md) and the model config's on a GPU.
+  c.compute_dtype = 'auto'
   return c
 
 
@@ -78,6 +89,8 @@ def validate(c) -> None:
     bad('batch', c.batch, '[1, 4096]')
   if c.ckpt.which not in ('ema', 'params'):
     bad('ckpt.which', c.ckpt.which, "'ema' or 'params'")
+  if c.compute_dtype not in COMPUTE_DTYPES:
+    bad('compute_dtype', c.compute_dtype, COMPUTE_DTYPES)
   if c.planner.steps < 0:
     bad('planner.steps', c.planner.steps, '>= 0 (0 = the model config)')
   model_configs.validate_model_config(c.model)

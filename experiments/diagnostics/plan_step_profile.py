@@ -1,5 +1,5 @@
 """Where a gpu-preset plan step's time goes on this machine (batch 16): S (prompt encoding and alignment),
-F, one UNet pass; weights of releases/gpu_h100 (costs do not depend on the weights).
+F, one UNet pass, and S per plan step once V(x_0) and the prompt are encoded once per episode; weights of releases/gpu_h100 (costs do not depend on the weights).
 
   python -m experiments.diagnostics.plan_step_profile [float32|bfloat16]   (default: the release's dtype)
 Results: docs/benchmarks.md."""
@@ -29,7 +29,10 @@ from cotdiff_jax.models import Planner
 enc = jax.jit(lambda p, pr: models.encode_prompt(p, pr))
 ptok, pmask = enc(pp, prompt)
 al = jax.jit(lambda p, a, b, t, m: models._apply(p, a, b, t, m, method=Planner.align_tokens))
-parts = [('S (condition)', lambda: cond(pp, img, img, prompt)), ('F (policy)', lambda: pol(fp, img, img)),
+ctx = jax.jit(models.episode_context)(pp, img, prompt)
+cond_ctx = jax.jit(lambda p, b, cx: models.condition(p, None, b, None, cx))
+parts = [('S (condition)', lambda: cond(pp, img, img, prompt)),
+         ('S per plan step from the episode context', lambda: cond_ctx(pp, img, ctx)), ('F (policy)', lambda: pol(fp, img, img)),
          ('E (one UNet pass)', lambda: un(pp, x, img, cnd)), ('encode_prompt', lambda: enc(pp, prompt)),
          ('align_tokens', lambda: al(pp, img, img, ptok, pmask))]
 for name, f in parts:
