@@ -14,7 +14,6 @@ optimiser can freeze or re-weight them with optax.multi_transform):
     models.mask_logits(pp, z_align) -> f32 [B, V, h, w]
     models.unet_apply(pp, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
                       drop=None, train=False, rng=None) -> f32 [B, V, H, W, 3]
-    models.sample(pp, x0, xi, prompt, key, ...) -> subgoal f32 [B, V, H, W, 3] in [-1, 1]
 Policy and baseline (separate trees):
     models.policy_apply(params['policy'], obs, subgoal) -> logits dict
     models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
@@ -37,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cotdiff_jax.diffusion import guidance, samplers, schedules, targets
+from cotdiff_jax.diffusion import guidance, schedules
 from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, unet, vision
 from envs.tabletop import assets, prompts
 
@@ -258,24 +257,6 @@ class Models:
       return self.unet_apply(params, x_t, t, tile(cond_frame), tile(cond.z_align), tile(cond.prompt_tokens),
                              tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop)
     return fn
-
-  def sample(self, params, x0, xi, prompt: Prompt, key, direction: int = 0, steps: int | None = None,
-             eta: float | None = None, weights=None, levels=None, return_x0s: bool = False):
-    """One subgoal: DDIM from noise, conditioned on (x0, xi, prompt), guided passes batched."""
-    d = self.cfg.diffusion
-    cond = self.condition(params, x0, xi, prompt)
-    levels = d.guidance_levels if levels is None else levels
-    weights = d.guidance_weights if weights is None else weights
-    model_fn = guidance.guided(self.denoiser(params, cond, xi, direction),
-                               guidance.drop_patterns(levels), jnp.asarray(weights, jnp.float32))
-    k_noise, k_sample = jax.random.split(key)
-    x_T = jax.random.normal(k_noise, xi.shape, jnp.float32)
-    out = samplers.ddim_sample(model_fn, self.schedule, x_T, k_sample, steps or d.sample_steps,
-                               d.eta if eta is None else eta, d.prediction, d.clip_x0, return_x0s)
-    residual = targets.is_residual(d)
-    if return_x0s:
-      return targets.decode(out[0], xi, residual), targets.decode(out[1], xi[None], residual)
-    return targets.decode(out, xi, residual)
 
   # ----- policy and baseline -----
   def policy_apply(self, params, obs, subgoal):

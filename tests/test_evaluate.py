@@ -248,18 +248,14 @@ def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
   assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
-def test_chain_modes_differ_only_in_what_each_step_starts_from():
+def test_chain_modes_differ_only_in_what_each_step_starts_from(small_planner):
   """A freshly initialised residual planner predicts no change (E's output conv starts at zero), so each
-  subgoal is exactly its conditioning frame: the true x_k teacher-forced, x_0 again autoregressively."""
+  subgoal is exactly its conditioning frame: the true x_k teacher-forced, x_0 again autoregressively.
+  The training grid (train/loop.chain_grid) draws the autoregressive chain under the true one."""
   from cotdiff_jax.eval import chains as chainlib
-  from experiments.configs import model as model_configs
-  cfg = model_configs.model_config('tiny')
-  cfg.height, cfg.width = 16, 32
-  cfg.unet.update(base=8, mults=(1,), attn_levels=())
-  cfg.policy.update(conv_widths=(8, 8), conv_out=4, hidden=16)
+  from cotdiff_jax.train import loop as looplib
+  cfg, models, pp = small_planner
   assert cfg.diffusion.residual and cfg.diffusion.prediction == 'x0'
-  models = models_lib.make_models(cfg)
-  pp = jax.jit(models.init_planner)(jax.random.PRNGKey(0))
   img, prompt = models.dummy_inputs(2)
   frames = np.asarray(jax.random.randint(jax.random.PRNGKey(1), (2, 3) + img.shape[1:], 0, 256)).astype(np.uint8)
   chain = dict(frames=frames, frame_valid=np.array([[True, True, True], [True, True, False]]),
@@ -277,3 +273,12 @@ def test_chain_modes_differ_only_in_what_each_step_starts_from():
   np.testing.assert_array_equal(true, frames[:, 1:][chain['frame_valid'][:, 1:]])
   with pytest.raises(ValueError, match='mode'):
     generate(pp, chain, keys, 'open_loop')
+  grid = looplib.chain_grid(models, pp, dict(chain, action_valid=chain['frame_valid'][:, 1:]),
+                            jax.random.key(0), episodes=2)
+  v, h, w = img.shape[1:4]
+  assert grid.shape == (4 * (v * h + 2), 3 * (w + 2), 3)
+  cell = lambda r, k: grid[r * (v * h + 2) + 1:(r + 1) * (v * h + 2) - 1, k * (w + 2) + 1:(k + 1) * (w + 2) - 1]
+  np.testing.assert_array_equal(cell(0, 0), frames[0, 0].reshape(v * h, w, 3))
+  for k in range(3):
+    np.testing.assert_array_equal(cell(1, k), cell(0, 0))   # episode 0's imagined chain: x_0 throughout
+  assert np.all(cell(3, 2) == 128)                          # episode 1 made no second step: grey

@@ -182,23 +182,18 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
 
 # ------------------------------------------------------------------------- stage-2 PNG grid
 
-def chain_grid(models, params, chains: dict, key, episodes: int) -> np.ndarray:
+def chain_grid(models, params, chains: dict, key, episodes: int, use_align: bool = True) -> np.ndarray:
   """u8 image: per episode a ground-truth row x_0..x_N and a generated row x_0, x^_1..x^_N, where
-  x^_{i+1} is sampled from (x_0, x^_i, prompt): the chain the planner would imagine. Views are
-  stacked vertically inside a cell; invalid steps are grey."""
+  x^_{i+1} is sampled from (x_0, x^_i, prompt): the chain the planner would imagine (eval.chains'
+  autoregressive mode, the same sampler as the closed loop). Views are stacked vertically inside a
+  cell; invalid steps are grey. use_align=False for the SuSIE variants, which train without S."""
   ch = jax.device_get({k: chains[k][:episodes] for k in
                        ('frames', 'action_valid', 'prompt_tokens', 'prompt_img_ref', 'prompt_mask',
                         'bank_images', 'bank_mask')})
-  params = jax.device_get(params)
-  prompt = models_lib.Prompt(tokens=ch['prompt_tokens'], img_ref=ch['prompt_img_ref'],
-                             mask=ch['prompt_mask'], bank_images=ch['bank_images'], bank_mask=ch['bank_mask'])
-  sample = _jitted_sampler(models)
   frames = ch['frames']                                  # [G, N+1, V, H, W, 3]
-  n = frames.shape[1] - 1
-  gen = [frames[:, 0]]
-  for i in range(n):
-    gen.append(np.asarray(sample(params, frames[:, 0], gen[-1], prompt, jax.random.fold_in(key, i))))
-  gen = np.stack(gen, 1)
+  generate = _generator(models, use_align)
+  keys = jax.random.split(key, frames.shape[0])
+  gen = np.concatenate([frames[:, :1], generate(jax.device_get(params), ch, keys, 'autoregressive')], 1)
   valid = np.concatenate([np.ones((frames.shape[0], 1), bool), ch['action_valid']], 1)
   grey = np.full_like(frames, 128)
   gt = np.where(valid[..., None, None, None, None], frames, grey)
@@ -210,14 +205,16 @@ def chain_grid(models, params, chains: dict, key, episodes: int) -> np.ndarray:
   return cells.transpose(0, 2, 1, 3, 4).reshape(r * (v * h + 2), cols * (w + 2), 3)
 
 
-_SAMPLERS: dict = {}
+_GENERATORS: dict = {}
 
 
-def _jitted_sampler(models):
-  if id(models) not in _SAMPLERS:
-    _SAMPLERS[id(models)] = (models, jax.jit(
-        lambda p, x0, xi, prompt, key: models_lib.to_uint8(models.sample(p, x0, xi, prompt, key))))
-  return _SAMPLERS[id(models)][1]
+def _generator(models, use_align: bool):
+  """One compiled chain generator per (models, use_align), reused by every grid of a run."""
+  k = (id(models), use_align)
+  if k not in _GENERATORS:
+    from cotdiff_jax.eval import chains as chains_lib
+    _GENERATORS[k] = (models, chains_lib.make_generator(models, use_align=use_align))
+  return _GENERATORS[k][1]
 
 
 def grid_hooks(c):
@@ -236,7 +233,8 @@ def grid_hooks(c):
         return
       from envs.tabletop import render
       chains = source.current_chains(0)
-      img = chain_grid(models, state.ema_params, chains, jax.random.key(c.seed + step), episodes)
+      img = chain_grid(models, state.ema_params, chains, jax.random.key(c.seed + step), episodes,
+                       use_align=c.diffusion.variant == 'cotdiff')
       os.makedirs(out_dir, exist_ok=True)
       render.write_png(os.path.join(out_dir, f'step_{step:07d}.png'), img)
     return [hook]
