@@ -38,7 +38,10 @@ Oracle (reactive, from ObjState only): candidates are (pending target block, fre
 the block's next hop; a hop is "clean" when neither the plate's swept box nor the block's track comes
 within CLEAR_MARGIN of another block (nor, for the track, of the line). Best: clean, then the most
 advanced route phase, then slots far from the blocks' side first (so later pushes never sweep over
-placed blocks), then the shortest push.
+placed blocks), then the shortest push. Exceeding plans to the end instead (one hop per target, the
+later hops predicted kinematically): the first hop of the plan whose worst hop keeps the most
+clearance; a block that stopped at a slot but not wholly inside may be pushed on into that slot; the
+slot row keeps ROW_FRONT_MARGIN from the open side, away from the line.
 """
 from __future__ import annotations
 
@@ -65,6 +68,7 @@ HALF_DIAG = float(np.sqrt(2.0) * HALF)        # the cube's footprint reach at an
 PUSH_GAP = 0.005                              # plate face starts this far behind a block at any yaw
 CLEAR_MARGIN = 0.01                           # oracle: other blocks keep this far from a push
 LINE_MARGIN = 0.015                           # oracle: a track keeps this far from the line
+ROW_FRONT_MARGIN = 0.01                       # exceeding oracle: slot footprints keep this far inside the open side
 SPACING_RADIUS = 0.04                         # sampled block centres keep 2x this apart
 FREE_RADIUS = 0.04                            # a slot with a block centre this close is taken
 
@@ -376,7 +380,11 @@ class Sweep:
       zone = _box(line_x + line_hx, jnp.float32(front), jnp.float32(ry - inner), jnp.float32(ry + inner))
       exceed = _box(jnp.float32(back), line_x + line_hx, jnp.float32(ry - 0.5 * width),
                     jnp.float32(ry + 0.5 * width))
-      row_x = 0.5 * (line_x + line_hx + front)
+      # The row keeps ROW_FRONT_MARGIN from the open side rather than sitting mid-zone: a placed block
+      # that a later push disturbs, or a pushed block sliding on at release (1-2 cm), moves toward the
+      # line (every push runs -x), where any overlap fails the episode, while a block left sticking out
+      # of the open side is only pushed in again.
+      row_x = jnp.maximum(0.5 * (line_x + line_hx + front), front - HALF_DIAG - ROW_FRONT_MARGIN)
     # Far side first: a later push then never sweeps over an earlier placed block.
     dy = lay.slot_dy * jnp.array([-1.0, 0.0, 1.0]) * side
     slots = jnp.stack([jnp.full((3,), row_x), ry + dy], -1).astype(jnp.float32)
@@ -438,16 +446,20 @@ class Sweep:
     return wp, phase.astype(jnp.int32)
 
   def _candidates(self, spec, obj):
-    """Every (block, slot) hop, vmapped: dict of [KP * 3] arrays (block, wp, phase, ok, clean, score)."""
+    """Every (block, slot) hop, vmapped: dict of [KP * 3] arrays (block, wp, phase, ok, clean, clear,
+    pref, score); clear is the hop's clearance (clean: >= CLEAR_MARGIN), pref the slot order / phase /
+    length part of score."""
     g = spec.goal
     active = spec.active[:KP]
     xy = obj.pos[:, :2]
     pending = g['target'] & ~footprint_inside(g['zone'], xy, obj.yaw)
-    taken = jnp.any((jnp.linalg.norm(g['slots'][:, None] - xy[None], axis=-1) < FREE_RADIUS) & active[None],
-                    axis=1)
+    near = (jnp.linalg.norm(g['slots'][:, None] - xy[None], axis=-1) < FREE_RADIUS) & active[None]   # [3, KP]
     line_on = jnp.ones(g['line_pts'].shape[0], bool)
 
     def one(i, j):
+      # exceeding: a block that stopped at a slot but not wholly inside the zone (physics drift) may be
+      # pushed on into that same slot, rather than across the row to another one over placed blocks.
+      taken = jnp.any(near[j] & ((jnp.arange(KP) != i) | self.touching))
       wp, phase = self._hop(spec, xy[i], g['slots'][j])
       clear = push_clearance(xy[i], wp, xy, active & (jnp.arange(KP) != i)) - HALF_DIAG
       clean = clear >= CLEAR_MARGIN
@@ -455,19 +467,53 @@ class Sweep:
         line_clear = push_clearance(xy[i], wp, g['line_pts'], line_on, plate=False) - HALF_DIAG
         clean = clean & (line_clear >= LINE_MARGIN)
         clear = jnp.minimum(clear, line_clear)
-      score = (jnp.where(clean, 0.0, -1e3 + 1e3 * jnp.clip(clear, -0.5, 0.5)) +
-               100.0 * jnp.asarray(_PHASE_RANK)[phase] - 10.0 * j - jnp.linalg.norm(wp - xy[i]))
-      return dict(block=i, wp=wp, phase=phase, ok=pending[i] & ~taken[j], clean=clean, score=score)
+      pref = 100.0 * jnp.asarray(_PHASE_RANK)[phase] - 10.0 * j - jnp.linalg.norm(wp - xy[i])
+      score = jnp.where(clean, 0.0, -1e3 + 1e3 * jnp.clip(clear, -0.5, 0.5)) + pref
+      return dict(block=i, wp=wp, phase=phase, ok=pending[i] & ~taken, clean=clean, clear=clear,
+                  pref=pref, score=score)
 
     ii, jj = jnp.meshgrid(jnp.arange(KP), jnp.arange(3), indexing='ij')
     return jax.vmap(one)(ii.reshape(-1), jj.reshape(-1))
 
+  def _plan_values(self, spec, obj, depth: int):
+    """Exceeding: (candidates, value [KP * 3]): for each hop, the worst clearance (capped at
+    CLEAR_MARGIN) of the best plan of up to `depth` hops that starts with it, the later hops predicted
+    with kinematic_push; a plan ends when the goal count is met (-inf: no hop left before that)."""
+    cand = self._candidates(spec, obj)
+    value = jnp.minimum(cand['clear'], CLEAR_MARGIN)
+    if depth > 1:
+      active = spec.active[:KP]
+
+      def after(block, wp):
+        nxt, _, _ = kinematic_push(obj, push_action(obj.pos[block, :2], wp), active, 1)
+        c2, v2 = self._plan_values(spec, nxt, depth - 1)
+        best = jnp.max(jnp.where(c2['ok'], v2, -jnp.inf))
+        return jnp.where(self.zone_count(spec, nxt) >= spec.goal['count'], jnp.inf, best)
+
+      value = jnp.minimum(value, jax.vmap(after)(cand['block'], cand['wp']))
+    return cand, value
+
   def _plan(self, spec, obj):
     """(block index, waypoint xy, phase) of the oracle's next push.
 
-    One step of look-ahead: a clean hop after which a clean hop exists (or the goal count is met)
-    beats a clean dead end, which beats the least bad unclean hop.
+    touching: one step of look-ahead: a clean hop after which a clean hop exists (or the goal count
+    is met) beats a clean dead end, which beats the least bad unclean hop.
+    exceeding: the hop that starts the plan whose worst hop (to the end, one hop per target) keeps the
+    most clearance, capped at CLEAR_MARGIN (ties: the slot order and shortest push of `pref`). The
+    slots are 0.055 apart and the plate is 0.08 wide, so once a slot is filled out of the far-side-first
+    order, a later diagonal push into the row sweeps over a placed block and carries it over the line
+    (the physics' constraint_crossed failures); a one-step look-ahead took a clean dead end there in
+    preference to a hop only 1 mm short of CLEAR_MARGIN, forcing a far worse hop later.
     """
+    if not self.touching:
+      cand, worst = self._plan_values(spec, obj, MAX_TARGETS)
+      # 1e5 per metre: 0.2 mm of clearance outweighs the slot order and push length of `pref`; a plan
+      # that cannot finish (-inf) ranks below every finite one but stays finite, so argmax keeps to
+      # the `ok` hops.
+      score = 1e5 * jnp.maximum(worst, -1.0) + cand['pref']
+      best = jnp.argmax(jnp.where(cand['ok'], score, -jnp.inf))
+      return cand['block'][best].astype(jnp.int32), cand['wp'][best], cand['phase'][best]
+
     cand = self._candidates(spec, obj)
     active = spec.active[:KP]
 
