@@ -75,6 +75,8 @@ def generate(cfg, out_dir: str, progress: bool = True) -> dict:
     writer.write_shard(i, {k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
   bar.close()
   summary = summarize(out_dir, writer.meta)
+  # Physics is bit-identical per batch size, not across batch sizes (docs/benchmark.md): record it.
+  summary['batch_size'] = int(cfg.batch_size)
   writer.write_summary(summary)
   return summary
 
