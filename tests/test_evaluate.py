@@ -187,39 +187,33 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result(small_planner):
   np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)
 
 
-def test_episode_context_gives_the_same_subgoals_as_recomputing_it(small_planner):
-  """The closed loop encodes x_0 and the prompt once per episode (loop.prepare); sampling from that
-  context must equal sampling from scratch, and the SuSIE path (S skipped) must equal S's tokens zeroed."""
+def test_episode_context_gives_the_same_condition_as_recomputing_it(small_planner):
+  """The closed loop encodes x_0 and the prompt once per episode (loop.prepare); the condition E sees
+  (and so every subgoal, which depends on x_0 and the prompt only through it) must equal the one
+  recomputed from scratch, and the SuSIE path (S skipped) must give S's tokens zeroed. Conditions, not
+  samples, are compared: a sampler compile per case cost CI minutes."""
   cfg, models, pp = small_planner
-  # A fresh residual E returns x_i whatever the condition (its output conv starts at zero): perturb
-  # every weight so the sample depends on S and the prompt.
-  @jax.jit
-  def perturb(pp):
-    leaves, tree = jax.tree.flatten(pp)
-    ks = jax.random.split(jax.random.PRNGKey(5), len(leaves))
-    return jax.tree.unflatten(tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, ks)])
-  pp = perturb(pp)
   img, prompt = models.dummy_inputs(2)
   x0 = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
   xi = jax.random.randint(jax.random.PRNGKey(3), img.shape, 0, 255).astype(np.uint8)
   prompt = prompt.replace(bank_images=jax.random.randint(jax.random.PRNGKey(4), prompt.bank_images.shape,
                                                          0, 255).astype(np.uint8))
-  keys = jax.random.split(jax.random.PRNGKey(2), 2)
-  # Unit weights: one UNet pass per step (the context is independent of guidance), a quicker compile.
-  st = planner_lib.PlannerSettings(steps=1, weights=(1.0, 1.0))
-  ctx = jax.jit(models.episode_context)(pp, x0, prompt)
-  for use_align in (True, False):
-    sample = jax.jit(lambda pp, c: planner_lib.sample_subgoal(models, pp, x0, xi, prompt, keys, st,
-                                                              use_align=use_align, context=c))
-    scratch, cached = np.asarray(sample(pp, None)), np.asarray(sample(pp, ctx))
-    np.testing.assert_allclose(cached, scratch, atol=1e-5)
-    assert np.abs(scratch - ((np.asarray(xi) / 127.5) - 1.0)).max() > 1e-2   # the condition mattered
-  full = jax.jit(models.condition)(pp, x0, xi, prompt)
-  from_ctx = jax.jit(lambda pp, c: models.condition(pp, None, xi, None, c))(pp, ctx)
-  np.testing.assert_allclose(np.asarray(from_ctx.z_align), np.asarray(full.z_align), atol=1e-5)
-  zeroed = jax.jit(models.condition_without_align)(pp, xi, prompt)
-  assert zeroed.z_align.shape == full.z_align.shape and zeroed.z_align.dtype == full.z_align.dtype
-  assert not np.any(np.asarray(zeroed.z_align))
+
+  @jax.jit
+  def conditions(pp, x0, other_x0):
+    ctx = models.episode_context(pp, x0, prompt)
+    return (models.condition(pp, x0, xi, prompt), models.condition(pp, None, xi, None, ctx),
+            models.condition(pp, None, xi, None, models.episode_context(pp, other_x0, prompt)),
+            models.condition_without_align(pp, xi, prompt), models.condition_without_align(pp, xi, None, ctx))
+  full, cached, other, no_s, no_s_cached = conditions(pp, x0, xi)
+  for a, b in ((cached, full), (no_s_cached, no_s)):
+    np.testing.assert_allclose(np.asarray(a.z_align), np.asarray(b.z_align), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(a.prompt_tokens), np.asarray(b.prompt_tokens), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(a.prompt_mask), np.asarray(b.prompt_mask))
+  # The context is really used: another x_0 gives another condition.
+  assert np.abs(np.asarray(other.z_align) - np.asarray(full.z_align)).max() > 1e-3
+  assert no_s.z_align.shape == full.z_align.shape and no_s.z_align.dtype == full.z_align.dtype
+  assert not np.any(np.asarray(no_s.z_align))
 
 
 def test_plain_flags_set_to_equal_values_all_apply():
