@@ -6,8 +6,7 @@ serves both directions, and x_i is a frame that exists when planning.
   backward: E(noisy x_i     | cond x_{i+1}, z_align^i, P, direction 1)
 So the forward prediction sees x_{i+1} only through its noised input (tests check the gradient).
 
-Batch fields (B leading): x0, xi, xnext [B, V, H, W, 3] (u8, or float in [-1, 1]); the prompt as a
-models.Prompt; weight f32 [B] (0 for padding pairs) or None.
+The training loss that sums the terms (and the ablation switches) is train.stages.make_diffusion_loss.
 """
 from __future__ import annotations
 
@@ -16,7 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from cotdiff_jax.diffusion import guidance, schedules as sch, targets
-from cotdiff_jax.nn import layers, vision
+from cotdiff_jax.nn import vision
 
 
 def mask_loss(logits, change_mask, patch: int, weight=None):
@@ -33,49 +32,30 @@ def mask_loss(logits, change_mask, patch: int, weight=None):
   return loss, {'mask_bce': loss, 'mask_iou': inter / jnp.maximum(union, 1.0)}
 
 
-def eq2_predictions(models, params, x0, xi, xnext, prompt, t, xt_fwd, xt_bwd, drop_fwd=None, drop_bwd=None):
-  """Network outputs of both directions from given noisy inputs. -> (out_fwd, out_bwd) f32."""
-  cond = models.condition(params, x0, xi, prompt)
-  args = (cond.z_align, cond.prompt_tokens, cond.prompt_mask)
-  out_fwd = models.unet_apply(params, xt_fwd, t, xi, *args, 0, drop_fwd)
-  out_bwd = None
-  if xt_bwd is not None:
-    out_bwd = models.unet_apply(params, xt_bwd, t, xnext, *args, 1, drop_bwd)
-  return out_fwd, out_bwd
+def eq2_output(models, params, cond, x_t, t, cond_frame, direction: int, drop=None):
+  """E's output for one direction of Eq. 2: noisy x_t, conditioned on cond_frame (x_i forward, x_{i+1}
+  backward), one models.Condition for both directions (z_align^i = S(x_0, x_i, P))."""
+  return models.unet_apply(params, x_t, t, cond_frame, cond.z_align, cond.prompt_tokens, cond.prompt_mask,
+                           direction, drop)
 
 
-def diffusion_loss(models, params, batch: dict, prompt, key, bidirectional: bool | None = None):
-  """Mean-squared error on the eps / v target, forward (+ backward). Returns (loss, metrics)."""
+def eq2_term(models, params, cond, clean, cond_frame, direction: int, t, key):
+  """One term of Eq. 2, the one used in training: noise the target `clean` (x_{i+1} forward, x_i backward;
+  a residual against cond_frame when the config says so) at timesteps t [B], drop conditions for
+  guidance, and return the mean squared error on the config's prediction target (eps / v / x0)."""
   d = models.cfg.diffusion
-  bidirectional = d.bidirectional if bidirectional is None else bidirectional
-  sched = models.schedule
-  x0, xi, xnext = batch['x0'], batch['xi'], batch['xnext']
-  b = xi.shape[0]
-  k_t, k_ef, k_eb, k_df, k_db = jax.random.split(key, 5)
-  t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
-  residual = targets.is_residual(d)
-  tgt_fwd = targets.encode(xnext, xi, residual)
-  tgt_bwd = targets.encode(xi, xnext, residual)
-  eps_f = jax.random.normal(k_ef, tgt_fwd.shape)
-  eps_b = jax.random.normal(k_eb, tgt_bwd.shape)
-  xt_f = sch.q_sample(sched, tgt_fwd, t, eps_f)
-  xt_b = sch.q_sample(sched, tgt_bwd, t, eps_b) if bidirectional else None
-  drop_f = guidance.sample_cond_drop(k_df, b, d.cond_dropout)
-  drop_b = guidance.sample_cond_drop(k_db, b, d.cond_dropout)
-  out_f, out_b = eq2_predictions(models, params, x0, xi, xnext, prompt, t, xt_f, xt_b, drop_f, drop_b)
-  w = jnp.ones((b,), jnp.float32) if batch.get('weight') is None else batch['weight'].astype(jnp.float32)
-  norm = jnp.maximum(w.sum(), 1.0)
+  k_eps, k_drop = jax.random.split(key)
+  x = targets.encode(clean, cond_frame, targets.is_residual(d))
+  eps = jax.random.normal(k_eps, x.shape, jnp.float32)
+  x_t = sch.q_sample(models.schedule, x, t, eps)
+  drop = guidance.sample_cond_drop(k_drop, x.shape[0], d.cond_dropout)
+  out = eq2_output(models, params, cond, x_t.astype(cond.z_align.dtype), t, cond_frame, direction, drop)
+  return jnp.mean((out.astype(jnp.float32) - sch.target(models.schedule, x, t, eps, d.prediction)) ** 2)
 
-  def mse(out, x_clean, eps):
-    err = jnp.mean((out - sch.target(sched, x_clean, t, eps, d.prediction)) ** 2, axis=(1, 2, 3, 4))
-    return (err * w).sum() / norm
 
-  loss_f = mse(out_f, tgt_fwd, eps_f)
-  metrics = {'loss_forward': loss_f}
-  loss = loss_f
-  if bidirectional:
-    loss_b = mse(out_b, tgt_bwd, eps_b)
-    metrics['loss_backward'] = loss_b
-    loss = loss + loss_b
-  metrics['loss'] = loss
-  return loss, metrics
+def eq2_predictions(models, params, x0, xi, xnext, prompt, t, xt_fwd, xt_bwd=None):
+  """Both directions' outputs from given noisy inputs (for checks and diagnostics). -> (fwd, bwd|None)."""
+  cond = models.condition(params, x0, xi, prompt)
+  out_fwd = eq2_output(models, params, cond, xt_fwd, t, xi, 0)
+  out_bwd = None if xt_bwd is None else eq2_output(models, params, cond, xt_bwd, t, xnext, 1)
+  return out_fwd, out_bwd

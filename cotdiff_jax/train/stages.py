@@ -15,9 +15,9 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cotdiff_jax.diffusion import guidance, losses, schedules as sch, targets
+from cotdiff_jax.diffusion import losses
 from cotdiff_jax.models import Prompt, pad_prompt
-from cotdiff_jax.nn import layers, vision
+from cotdiff_jax.nn import vision
 
 # The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them.
 ALIGN_PARTS = ('vision', 'image_pool', 'prompt', 'align', 'mask_head')
@@ -106,21 +106,8 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
   the step's sub-prompt (the SuSIE-with-sub-prompts baseline)."""
   if not (forward or backward):
     raise ValueError('diffusion loss needs the forward or the backward term')
-  d = models.cfg.diffusion
   sched = models.schedule
   patch = models.cfg.vision.patch
-
-  residual = targets.is_residual(d)
-
-  def term(params, cond, clean, cond_frame, direction, t, key):
-    k_eps, k_drop = jax.random.split(key)
-    x = targets.encode(clean, cond_frame, residual)
-    eps = jax.random.normal(k_eps, x.shape, jnp.float32)
-    x_t = sch.q_sample(sched, x, t, eps)
-    drop = guidance.sample_cond_drop(k_drop, x.shape[0], d.cond_dropout)
-    out = models.unet_apply(params, x_t.astype(cond.z_align.dtype), t, cond_frame, cond.z_align,
-                            cond.prompt_tokens, cond.prompt_mask, direction, drop)
-    return jnp.mean((out.astype(jnp.float32) - sch.target(sched, x, t, eps, d.prediction)) ** 2)
 
   def loss_fn(params, batch, rng):
     k_t, k_f, k_b = jax.random.split(rng, 3)
@@ -129,10 +116,10 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
     cond = models.condition(params, batch['x0'], batch['xi'], step_prompt(batch, subprompt))
     aux, loss = {}, jnp.zeros((), jnp.float32)
     if forward:
-      aux['loss_forward'] = term(params, cond, batch['xnext'], batch['xi'], 0, t, k_f)
+      aux['loss_forward'] = losses.eq2_term(models, params, cond, batch['xnext'], batch['xi'], 0, t, k_f)
       loss = loss + aux['loss_forward']
     if backward:
-      aux['loss_backward'] = term(params, cond, batch['xi'], batch['xnext'], 1, t, k_b)
+      aux['loss_backward'] = losses.eq2_term(models, params, cond, batch['xi'], batch['xnext'], 1, t, k_b)
       loss = loss + aux['loss_backward']
     if mask_weight > 0:
       mb, m = losses.mask_loss(models.mask_logits(params, cond.z_align).astype(jnp.float32),
