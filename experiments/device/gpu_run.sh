@@ -31,6 +31,14 @@ if grep -q "all stages done" "$LAST" && [ ! -f .state/bench_done ] && [ "$(left)
   timeout $(( $(left) - 60 )) python3 -u -m experiments.bench_train --config=experiments/configs/train.py:gpu --stages policy,align,diffusion --json .state/bench_train_gpu.json > .state/bench_train.log 2>&1; echo "bench_train rc=$?"
   xla_quiet .state/bench_train.log | tail -6; touch .state/bench_done
 fi
+# A stage cut short by the machine's budget still comes back: its latest checkpoint as a release marked
+# partial (the manifest records its step), so the last call of a session is never lost.
+for s in diffusion abstract; do
+  if [ -d runs/gpu/$s/ckpt ] && [ ! -d runs/gpu_release/$s ] && [ "$(left)" -gt 45 ]; then
+    timeout 40 python3 -m experiments.export --ckpt runs/gpu/$s/ckpt --out runs/gpu_release/${s}_partial > /dev/null 2>&1 \
+      && echo "exported unfinished $s as runs/gpu_release/${s}_partial"
+  fi
+done
 tar -cf $OUT/bundle.tar .state runs/gpu_release runs/gpu/*/logs runs/gpu/oracle_stats.json 2>/dev/null
 bash experiments/device/pack_cache.sh 4; ls -la $OUT
 echo "call took $(( $(date +%s) - T0 )) s"
