@@ -3,6 +3,10 @@
 T0=$(date +%s); CALL=${1:-540}; EP=${2:-100}; METHODS=${3:-"oracle_subgoal cotdiff abstract"}
 source experiments/device/setup.sh
 mkdir -p .state/eval
+# A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the step).
+for s in diffusion abstract; do
+  [ ! -d runs/gpu_release/$s ] && [ -d runs/gpu_release/${s}_partial ] && cp -r runs/gpu_release/${s}_partial runs/gpu_release/$s
+done
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
