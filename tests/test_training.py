@@ -61,7 +61,8 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
 def test_stage1_trains_only_s_and_d():
   c = tiny()
   models = models_lib.make_models(T.resolve(c))
-  params = models.init(jax.random.key(0), trees=('planner',))['planner']
+  # Masks depend only on the tree's structure: shapes suffice (a real init compiles for ~26 s).
+  params = jax.eval_shape(lambda: models.init(jax.random.key(0), trees=('planner',)))['planner']
   mask = stages.trainable_mask('align', params)
   assert all(jax.tree.leaves(mask['align'])) and not any(jax.tree.leaves(mask['unet']))
   frozen2 = stages.trainable_mask('diffusion', params, freeze_align=True)
