@@ -2,6 +2,7 @@
 # results; once every stage is done, the training benchmark with the time that is left.
 # usage: bash experiments/device/gpu_run.sh SECONDS_FOR_THIS_CALL TRAIN_BUDGET_SECONDS_TOTAL
 #        STEPS=policy=N,align=N,diffusion=N,abstract=N bash ...   (explicit stage steps instead of plan_steps)
+#        EXTRA="--stages align,diffusion --config.data.tasks=(...)" bash ...   (more train_all flags)
 T0=$(date +%s); CALL=${1:-560}; TB=${2:-1300}
 source experiments/device/setup.sh
 mkdir -p .state
@@ -21,7 +22,7 @@ fi
 echo "stage steps: $(cat .state/steps.txt); $(left) s left in this call"
 M=$(python3 -c "print(max(0.5, ($(left) - 75) / 60))")
 timeout $(( $(left) - 40 )) python3 -m experiments.train_all --config=experiments/configs/train.py:gpu --config.workdir=runs/gpu \
-  --stage_steps $(cat .state/steps.txt) --minutes $M --resume --export runs/gpu_release --noprogress 2>&1 \
+  --stage_steps $(cat .state/steps.txt) --minutes $M --resume --export runs/gpu_release --noprogress ${EXTRA:-} 2>&1 \
   | xla_quiet > .state/train_all_$(date +%H%M%S).log
 LAST="$(ls -t .state/train_all_*.log | head -1)"
 tail -n 30 "$LAST" | cut -c1-300
