@@ -39,6 +39,9 @@ def main(argv):
                             'workdir': _CKPT.value, 'metric_nets': _METRIC_NETS.value})
   if _TASK.value:
     c.tasks = evallib.parse_tasks(_TASK.value)
+  # The method picks the planner too: susie loads the SuSIE-trained stage when the dir has one
+  # (eval/__init__._ckpt_dir), not only S's tokens dropped from the CoTDiffusion planner.
+  c.method = _METHOD.value
   if not (c.metric_nets or _INCEPTION.value):
     raise app.UsageError('fidelity needs features: --metric_nets DIR (python -m experiments.train_metric_nets) '
                          'or --inception WEIGHTS.npz')
