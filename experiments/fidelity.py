@@ -83,9 +83,9 @@ def main(argv):
   for (fam, mode), (gs, ts) in sorted(pools.items()):
     rows.append(dict(family=fam, mode=mode,
                      **fidlib.fid_and_kid(feature_fn(np.concatenate(gs)), feature_fn(np.concatenate(ts)))))
-  print(f'| family | mode | FID | KID (± std) | n generated / n reference |   features: {feature_name}')
+  print(f'| family | mode | FID | KID (± std over subsets) | n generated / n reference |   features: {feature_name}')
   for r in rows:
-    print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {r['kid']:.4f} ± {r['kid_std']:.4f} | "
+    print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_generated'], r['n_reference'])} | "
           f"{r['n_generated']} / {r['n_reference']} |")
   if _JSON.value:
     out = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),

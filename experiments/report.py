@@ -176,12 +176,13 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
 
 
 def fidelity_table(rows: list[dict], nets: dict) -> str:
+  from cotdiff_jax.metrics import fid as fidlib
   if not rows:
     return '_No generated subgoals with matching oracle_subgoal records: nothing to compare._'
-  lines = ['| method | family | FID | KID (± std) | n generated / n reference | state-grounded score (n) |',
+  lines = ['| method | family | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
            '|---|---|---|---|---|---|']
   for r in rows:
-    lines.append(f"| {r['method']} | {r['family']} | {r['fid']:.3f} | {r['kid']:.4f} ± {r['kid_std']:.4f} "
+    lines.append(f"| {r['method']} | {r['family']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])} "
                  f"| {r['n_gen']} / {r['n_ref']} | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
   return '\n'.join(lines)
 

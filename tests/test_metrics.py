@@ -65,6 +65,16 @@ def test_kid_near_zero_for_same_distribution_and_positive_when_shifted():
       fid.kid_from_features(a, b, num_subsets=5, subset_size=50, seed=7)
 
 
+def test_kid_of_whole_small_sets_prints_no_spread():
+  rng = np.random.default_rng(4)
+  a, b = rng.normal(size=(40, 4)), rng.normal(size=(40, 4))
+  row = fid.fid_and_kid(a, b)
+  # Every subset of a 40-sample set at subset size min(1000, 40) is the whole set: no spread to report.
+  assert row['kid_subset'] == 40 and row['kid_std'] < 1e-12
+  assert '±' not in fid.format_kid(row['kid'], row['kid_std'], row['kid_subset'], 40, 40)
+  assert '±' in fid.format_kid(0.1, 0.02, 20, 40, 40)
+
+
 def test_wilson_interval_known_values():
   lo, hi = stats.wilson_interval(8, 10)
   assert (lo, hi) == (pytest.approx(0.4902, abs=1e-4), pytest.approx(0.9433, abs=1e-4))

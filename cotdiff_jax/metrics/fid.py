@@ -117,6 +117,14 @@ def fid_and_kid(features_gen, features_ref, num_subsets: int = 50, subset_size: 
   return dict(fid=fid, kid=kid, kid_std=kid_std, kid_subset=size, n_generated=n_gen, n_reference=n_ref)
 
 
+def format_kid(kid: float, kid_std: float, subset: int, n_generated: int, n_reference: int) -> str:
+  """KID for a table: '± std' over subsets only when subsets are smaller than both sets; a subset of a
+  whole set is the same every draw, so its spread would print as a meaningless 0."""
+  if subset >= min(n_generated, n_reference):
+    return f'{kid:.4f} (whole sets)'
+  return f'{kid:.4f} ± {kid_std:.4f}'
+
+
 def _as_features(f) -> np.ndarray:
   f = np.asarray(f, np.float64)
   if f.ndim != 2:
