@@ -102,11 +102,13 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
         f'({len(np.unique(held["episode"]))} held-out episodes)', flush=True)
   key = jax.random.PRNGKey(seed)
   k_feat, k_probe, k_clip = jax.random.split(key, 3)
+  from experiments import cli as _cli
   steps, bs, lr = preset['steps'], preset['batch'], preset['lr']
   steps_of = lambda net: preset.get(f'{net}_steps', steps)
   common = dict(env_config=env_cfg, env_config_hash=_env_hash(env_cfg), seed=seed,
                 train_keyframes=int(len(train['episode'])), held_out_keyframes=int(len(held['episode'])),
-                steps={n: steps_of(n) for n in ('feat', 'probe', 'clip')}, batch=bs)
+                steps={n: steps_of(n) for n in ('feat', 'probe', 'clip')}, batch=bs,
+                git_commit=_cli.git_commit(), command=_cli.command_line())
   summary = {'out': out_dir, 'nets': {}}
 
   clock = time.time()
