@@ -48,9 +48,6 @@ def main(argv):
     c.tasks = evallib.parse_tasks(_TASK.value)
   if _SEEDS.value:
     c.seeds = tuple(int(s) for s in _SEEDS.value.split(','))
-  if _CKPT.value:
-    for w in ('planner', 'policy', 'abstract'):
-      c.ckpt[w] = 'auto'
   from experiments.configs import eval as eval_configs
   eval_configs.validate(c)
   import jax
