@@ -3,15 +3,16 @@
 T0=$(date +%s); CALL=${1:-540}; EP=${2:-100}; METHODS=${3:-"oracle_subgoal cotdiff abstract"}
 source experiments/device/setup.sh
 mkdir -p .state/eval
-# A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the step).
-for s in diffusion abstract; do
-  [ ! -d runs/gpu_release/$s ] && [ -d runs/gpu_release/${s}_partial ] && cp -r runs/gpu_release/${s}_partial runs/gpu_release/$s
-done
+# A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the
+# step), named through the eval config's ckpt paths so that the release dir itself stays as train_all wrote it.
+CKPT=""
+[ ! -d runs/gpu_release/diffusion ] && [ -d runs/gpu_release/diffusion_partial ] && CKPT="$CKPT --config.ckpt.planner=runs/gpu_release/diffusion_partial"
+[ ! -d runs/gpu_release/abstract ] && [ -d runs/gpu_release/abstract_partial ] && CKPT="$CKPT --config.ckpt.abstract=runs/gpu_release/abstract_partial"
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
   timeout $L python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu_release \
-    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --no_progress \
+    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --no_progress $CKPT \
     > .state/eval/eval_$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
   xla_quiet .state/eval/eval_$m.log | tail -16 | cut -c1-250
 done
