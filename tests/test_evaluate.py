@@ -276,3 +276,27 @@ def test_chain_modes_differ_only_in_what_each_step_starts_from(small_planner):
   for k in range(3):
     np.testing.assert_array_equal(cell(1, k), cell(0, 0))   # episode 0's imagined chain: x_0 throughout
   assert np.all(cell(3, 2) == 128)                          # episode 1 made no second step: grey
+
+
+def test_policy_is_built_from_its_own_checkpoint_config(tmp_path):
+  """A planner released after the policy head changed must not impose its policy config on an older
+  policy: cpu_tiny/policy predates heatmap_dilations (three plain convs); a planner manifest that names
+  dilations (1, 2, 4, 8) must still give a policy whose parameters fit the released ones."""
+  import shutil
+  from cotdiff_jax import eval as evallib
+  rel = os.path.join(os.path.dirname(__file__), '..', 'releases', 'cpu_tiny')
+  shutil.copytree(os.path.join(rel, 'diffusion'), tmp_path / 'diffusion')
+  shutil.copytree(os.path.join(rel, 'policy'), tmp_path / 'policy')
+  man = json.load(open(tmp_path / 'diffusion' / 'manifest.json'))
+  assert 'heatmap_dilations' not in json.load(open(tmp_path / 'policy' / 'manifest.json'))['model_config']['policy']
+  man['model_config']['policy']['heatmap_dilations'] = [1, 2, 4, 8]
+  json.dump(man, open(tmp_path / 'diffusion' / 'manifest.json', 'w'))
+  c = eval_configs.get_config('tiny')
+  c.workdir = str(tmp_path)
+  c.method = 'cotdiff'
+  models, params, prov = evallib.load_everything(c, ('planner', 'policy'))
+  assert prov['policy']['source'] != 'fresh'
+  assert tuple(models.policy.heatmap_dilations) == (1, 1, 1)
+  shapes = jax.eval_shape(models.init_policy, jax.random.PRNGKey(0))
+  assert (jax.tree.structure(shapes) == jax.tree.structure(params['policy']) and
+          all(a.shape == b.shape for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(params['policy']))))

@@ -285,3 +285,16 @@ def test_config_validation_names_field():
   with pytest.raises(ValueError, match='preset'):
     model_config('huge')
   assert model_config('default').preset == 'gpu'
+
+
+@pytest.mark.parametrize('dilations,reach', [((1, 1, 1), 3), ((1, 2, 4, 8), 15)])
+def test_heatmap_receptive_field(dilations, reach):
+  """Row r of the pick-x logits depends on exactly the input rows within the convs' reach of r (one bin
+  per pixel, so the resize is the identity): the reach the dilations are chosen for."""
+  h, w, r = 40, 16, 20
+  net = policy.TopHeatmap(8, h, w, dilations=dilations)
+  x = jax.random.normal(jax.random.PRNGKey(0), (1, h, w, 6))
+  params = net.init(jax.random.PRNGKey(1), x)
+  g = jax.grad(lambda x: net.apply(params, x)['x0'][0, r])(x)
+  rows = np.nonzero(np.abs(np.asarray(g[0])).sum(axis=(1, 2)) > 0)[0]
+  assert rows.min() == r - reach and rows.max() == r + reach

@@ -116,6 +116,12 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
         c.env.physics = ml_collections.ConfigDict(env['physics'])
       break
   model_cfg = model_cfg.copy_and_resolve_references()
+  # The policy and the baseline are built from their own checkpoint's sub-config: a planner and a policy
+  # trained by different runs may differ there (a policy head changed since the planner was trained).
+  for which in ('policy', 'abstract'):
+    own = (loaded[which][2].get('model_config') or {}).get(which)
+    if own is not None:
+      model_cfg[which] = ml_collections.ConfigDict(own)
   if c.views:
     views = tuple(v.strip() for v in c.views.split(','))
     if views != tuple(model_cfg.views) and any(loaded[w][0] for w in loaded):

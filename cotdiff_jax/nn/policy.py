@@ -109,6 +109,7 @@ class GoalPolicy(nn.Module):
   # this many conv channels, instead of the flattened features (see TopHeatmap). 0 = off.
   heatmap_width: int = 0
   heatmap_view: int = 0
+  heatmap_dilations: tuple[int, ...] = (1, 1, 1)
 
   @nn.compact
   def __call__(self, obs, subgoal):
@@ -124,7 +125,8 @@ class GoalPolicy(nn.Module):
                      xy=not self.heatmap_width)(f)
     if self.heatmap_width:
       top = x.reshape(b, v, hh, ww, 6)[:, self.heatmap_view]
-      out.update(TopHeatmap(self.heatmap_width, self.bins_x, self.bins_y, self.dtype)(top))
+      out.update(TopHeatmap(self.heatmap_width, self.bins_x, self.bins_y, self.dtype,
+                            tuple(self.heatmap_dilations))(top))
     return out
 
 
@@ -137,18 +139,24 @@ class TopHeatmap(nn.Module):
   fully convolutional map generalises across positions. The top view is orthographic with rows along
   x and columns along y (docs/architecture.md), so the map, resized to bins_x x bins_y, is the joint
   distribution over (x bin, y bin); x and y logits are its log-marginals (logsumexp over the other axis).
+
+  dilations: one 3x3 conv per entry. Three undilated convs see 7 x 7 pixels, less than an object at
+  64x128; where the object sits on a textured base (pick_in_order_then_restore) a change of texture then
+  looks the same where the object left and where it arrived, and pick and place collapse onto one spot.
+  Growing dilations (1, 2, 4, 8: 31 x 31 pixels) let each cell see the object's outline against its base.
   """
   width: int
   bins_x: int
   bins_y: int
   dtype: jnp.dtype = jnp.float32
+  dilations: tuple[int, ...] = (1, 1, 1)
 
   @nn.compact
   def __call__(self, x):
     chex.assert_rank(x, 4)
     h = jnp.concatenate([x, x[..., 3:] - x[..., :3]], -1)   # the change is what both maps look for
-    for _ in range(3):
-      h = nn.gelu(nn.Conv(self.width, (3, 3), dtype=self.dtype)(h))
+    for d in self.dilations:
+      h = nn.gelu(nn.Conv(self.width, (3, 3), kernel_dilation=(d, d), dtype=self.dtype)(h))
     h = nn.Conv(2, (1, 1), dtype=self.dtype)(h).astype(jnp.float32)
     b = h.shape[0]
     # Half-pixel-centred resize: bin k of n over the workspace has its centre where pixel row/col k of an

@@ -52,7 +52,9 @@ def _base() -> ml_collections.ConfigDict:
   # positions: docs/training.md). An absent key (configs saved before it existed) means 0.
   c.policy = ml_collections.ConfigDict(dict(
       conv_widths=(32, 64, 64, 64), conv_out=16, hidden=256, bins_x=64, bins_y=128, bins_yaw=36,
-      heatmap_width=32))
+      # Dilations 1, 2, 4, 8 see 31 x 31 pixels, more than an object at 64x128: with three plain convs
+      # (7 x 7) pick and place collapsed onto one spot on textured bases (docs/training.md, session 8).
+      heatmap_width=32, heatmap_dilations=(1, 2, 4, 8)))
   c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3))
   return c
 
@@ -77,6 +79,7 @@ def model_config(preset: str = 'gpu') -> ml_collections.ConfigDict:
     # ~80% one-object oracle_subgoal success from the same data and steps (docs/training.md).
     c.policy.update(conv_widths=(16, 32, 32), conv_out=8, hidden=64, bins_x=32, bins_y=64)
     c.policy.heatmap_width = 16
+    c.policy.heatmap_dilations = (1, 1, 1)  # objects are 3-5 pixels here; 7 x 7 already covers them
     c.abstract.update(vision_depth=1, prompt_depth=1, fusion_depth=1)
   validate_model_config(c)
   return c
@@ -165,6 +168,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
       bad(f'policy.{f}', pol[f], f'[{lo}, {hi}]')
   if not 0 <= pol.get('heatmap_width', 0) <= 256:
     bad('policy.heatmap_width', pol.heatmap_width, '[0, 256] (0 = off)')
+  dil = tuple(pol.get('heatmap_dilations', (1, 1, 1)))
+  if not 1 <= len(dil) <= 8 or any(not isinstance(d, int) or not 1 <= d <= 32 for d in dil):
+    bad('policy.heatmap_dilations', dil, '1 to 8 integers in [1, 32], one 3x3 conv each')
   if pol.get('heatmap_width', 0) and 'top' not in views:
     bad('policy.heatmap_width', pol.heatmap_width, "0 unless 'top' is among the views")
   if c.height % 2 ** len(pol.conv_widths) or c.width % 2 ** len(pol.conv_widths):
