@@ -8,6 +8,7 @@ mkdir -p .state/eval
 CKPT=""
 [ ! -d runs/gpu_release/diffusion ] && [ -d runs/gpu_release/diffusion_partial ] && CKPT="$CKPT --config.ckpt.planner=runs/gpu_release/diffusion_partial"
 [ ! -d runs/gpu_release/abstract ] && [ -d runs/gpu_release/abstract_partial ] && CKPT="$CKPT --config.ckpt.abstract=runs/gpu_release/abstract_partial"
+[ ! -d runs/gpu_release/policy ] && [ -d runs/gpu_release/policy_partial ] && CKPT="$CKPT --config.ckpt.policy=runs/gpu_release/policy_partial"
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break

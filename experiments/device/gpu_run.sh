@@ -34,7 +34,7 @@ if grep -q "all stages done" "$LAST" && [ ! -f .state/bench_done ] && [ "$(left)
 fi
 # A stage cut short by the machine's budget still comes back: its latest checkpoint as a release marked
 # partial (the manifest records its step), so the last call of a session is never lost.
-for s in diffusion abstract; do
+for s in policy diffusion abstract; do
   if [ -d runs/gpu/$s/ckpt ] && [ ! -d runs/gpu_release/$s ] && [ "$(left)" -gt 45 ]; then
     timeout 40 python3 -m experiments.export --ckpt runs/gpu/$s/ckpt --out runs/gpu_release/${s}_partial > /dev/null 2>&1 \
       && echo "exported unfinished $s as runs/gpu_release/${s}_partial"
