@@ -289,8 +289,7 @@ def make_models(cfg) -> Models:
     raise ValueError(f'policy.heatmap_width={heat} needs the top view, model views are {tuple(cfg.views)}')
   pol = policy.GoalPolicy(nv, tuple(p.conv_widths), p.conv_out, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
                           heatmap_width=heat, heatmap_view=tuple(cfg.views).index('top') if heat else 0,
-                          # .get: configs saved before heatmap_dilations existed had three plain convs.
-                          heatmap_dilations=tuple(p.get('heatmap_dilations', (1, 1, 1))))
+                          heatmap_dilations=tuple(p.get('heatmap_dilations', policy.PLAIN_HEATMAP_DILATIONS)))
   abstract = policy.AbstractPlanner(
       nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
       a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt)

@@ -28,6 +28,8 @@ from cotdiff_jax.nn import layers, prompt as prompt_lib, vision
 
 ACTION_KEYS = ('x0', 'y0', 'yaw0', 'x1', 'y1', 'yaw1')
 MAX_SYMMETRY = 6  # assets.SYMMETRY_ORDER.max(); orders above it are treated as this
+# TopHeatmap's convs before `heatmap_dilations` existed: what a config without that key means.
+PLAIN_HEATMAP_DILATIONS = (1, 1, 1)
 
 
 def bin_layout(cfg_policy, workspace_x, workspace_y):
@@ -109,7 +111,7 @@ class GoalPolicy(nn.Module):
   # this many conv channels, instead of the flattened features (see TopHeatmap). 0 = off.
   heatmap_width: int = 0
   heatmap_view: int = 0
-  heatmap_dilations: tuple[int, ...] = (1, 1, 1)
+  heatmap_dilations: tuple[int, ...] = PLAIN_HEATMAP_DILATIONS
 
   @nn.compact
   def __call__(self, obs, subgoal):
@@ -149,7 +151,7 @@ class TopHeatmap(nn.Module):
   bins_x: int
   bins_y: int
   dtype: jnp.dtype = jnp.float32
-  dilations: tuple[int, ...] = (1, 1, 1)
+  dilations: tuple[int, ...] = PLAIN_HEATMAP_DILATIONS
 
   @nn.compact
   def __call__(self, x):

@@ -6,9 +6,10 @@ mkdir -p .state/eval
 # A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the
 # step), named through the eval config's ckpt paths so that the release dir itself stays as train_all wrote it.
 CKPT=""
-[ ! -d runs/gpu_release/diffusion ] && [ -d runs/gpu_release/diffusion_partial ] && CKPT="$CKPT --config.ckpt.planner=runs/gpu_release/diffusion_partial"
-[ ! -d runs/gpu_release/abstract ] && [ -d runs/gpu_release/abstract_partial ] && CKPT="$CKPT --config.ckpt.abstract=runs/gpu_release/abstract_partial"
-[ ! -d runs/gpu_release/policy ] && [ -d runs/gpu_release/policy_partial ] && CKPT="$CKPT --config.ckpt.policy=runs/gpu_release/policy_partial"
+for pair in diffusion:planner abstract:abstract policy:policy; do   # <stage>:<eval ckpt key>
+  s=${pair%%:*}; r=runs/gpu_release/${s}_partial
+  [ ! -d runs/gpu_release/$s ] && [ -d $r ] && CKPT="$CKPT --config.ckpt.${pair#*:}=$r"
+done
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
