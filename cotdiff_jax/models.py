@@ -290,9 +290,14 @@ def make_models(cfg) -> Models:
   pol = policy.GoalPolicy(nv, tuple(p.conv_widths), p.conv_out, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
                           heatmap_width=heat, heatmap_view=tuple(cfg.views).index('top') if heat else 0,
                           heatmap_dilations=tuple(p.get('heatmap_dilations', policy.PLAIN_HEATMAP_DILATIONS)))
+  # .get: configs saved before abstract.spatial existed mean the flat head.
+  spatial = bool(a.get('spatial', False))
+  if spatial and 'top' not in tuple(cfg.views):
+    raise ValueError(f'abstract.spatial=True needs the top view, model views are {tuple(cfg.views)}')
   abstract = policy.AbstractPlanner(
       nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
-      a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt)
+      a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
+      spatial=spatial, heatmap_view=tuple(cfg.views).index('top') if spatial else 0)
   return Models(cfg=cfg, planner=Planner(cfg), policy=pol, abstract=abstract,
                 schedule=schedules.make_schedule(cfg.diffusion.schedule, cfg.diffusion.num_steps),
                 layout=policy.bin_layout(p, assets.WORKSPACE_X, assets.WORKSPACE_Y))

@@ -10,7 +10,8 @@ wall-clock budget for the whole command: when it runs out, the current stage sav
 step and the command stops; the same command with --resume continues every stage exactly where it was
 (machines that are lent for minutes at a time). A stage already at its step count is skipped. A stage
 that needs an earlier one (diffusion needs align) is not started until that one has finished.
---export writes a parameters-only release of every finished stage to DIR/<stage> (experiments.export).
+--export writes a parameters-only release of every finished stage to DIR/<stage> (experiments.export),
+each as soon as its stage is done.
 """
 from __future__ import annotations
 
@@ -71,6 +72,49 @@ def write_oracle_stats(c, source) -> None:
           f"failures {m['failures']}, unsettled keyframes {m['unsettled_keyframes']}/{m['keyframes']}", flush=True)
 
 
+def run_pipeline(plan, source, *, resume=False, deadline=None, export_dir='', export_dtype='bfloat16',
+                 progress=True, command='') -> dict:
+  """Runs the (name, loop stage, config) plan in order; {name: finished}. A finished stage is exported to
+  export_dir/<name> right away, not after the whole run: a lent machine that is taken back, or a call's
+  timeout during a later stage's compile, must not lose the stages already done (session 9 lost F so)."""
+  from cotdiff_jax.train import checkpoint, loop
+
+  def export(name, stage, s):
+    if not export_dir:
+      return
+    from cotdiff_jax.train import release
+    out = os.path.join(export_dir, name)
+    m = release.export(train_cfg.stage_dirs(s, stage)[0], out, export_dtype, 'ema')
+    print(f'[train_all] release {name}: step {m["steps"]}, {m["num_params"]} params -> {out}', flush=True)
+
+  finished = {}
+  for name, stage, s in plan:
+    ckpt_dir = train_cfg.stage_dirs(s, stage)[0]
+    latest = checkpoint.latest_step(ckpt_dir) if os.path.isdir(ckpt_dir) else None
+    if latest is not None and latest >= s.steps:
+      print(f'[train_all] {name}: already at step {latest}/{s.steps}, skipped', flush=True)
+      finished[name] = True
+      export(name, stage, s)
+      continue
+    if name == 'diffusion' and 'align' in finished and not finished['align']:
+      print('[train_all] diffusion waits for align to finish', flush=True)
+      finished[name] = False
+      continue
+    if deadline is not None and time.time() > deadline:
+      finished[name] = False
+      continue
+    print(f'[train_all] {name}: {s.steps} steps, workdir {s.workdir}', flush=True)
+    hooks = loop.grid_hooks(s) if stage == 'diffusion' else None
+    r = loop.run_stage(s, stage, resume=resume or latest is not None, source=source,
+                       command=command + f'  # stage {name}', make_hooks=hooks,
+                       deadline=deadline, progress=progress)
+    finished[name] = r.finished
+    if not r.finished:
+      break
+    export(name, stage, s)
+  return finished
+
+
 def main(argv):
   del argv
   t0 = time.time()
@@ -82,39 +126,11 @@ def main(argv):
   plan = [(name, *train_cfg.pipeline_stage(c, name, steps.get(name))) for name in _STAGES.value]
   for name, stage, s in plan:
     train_cfg.validate(s, stage)
-  from cotdiff_jax.train import checkpoint, loop, source as source_lib
+  from cotdiff_jax.train import source as source_lib
   gb = sharding.global_batch_size(c.per_device_batch, sharding.make_mesh())
   source = source_lib.make_source(c, gb)
-  finished = {}
-  for name, stage, s in plan:
-    ckpt_dir = train_cfg.stage_dirs(s, stage)[0]
-    latest = checkpoint.latest_step(ckpt_dir) if os.path.isdir(ckpt_dir) else None
-    if latest is not None and latest >= s.steps:
-      print(f'[train_all] {name}: already at step {latest}/{s.steps}, skipped', flush=True)
-      finished[name] = True
-      continue
-    if name == 'diffusion' and 'align' in finished and not finished['align']:
-      print('[train_all] diffusion waits for align to finish', flush=True)
-      finished[name] = False
-      continue
-    if deadline is not None and time.time() > deadline:
-      finished[name] = False
-      continue
-    print(f'[train_all] {name}: {s.steps} steps, workdir {s.workdir}', flush=True)
-    hooks = loop.grid_hooks(s) if stage == 'diffusion' else None
-    r = loop.run_stage(s, stage, resume=_RESUME.value or latest is not None, source=source,
-                       command=cli.command_line() + f'  # stage {name}', make_hooks=hooks,
-                       deadline=deadline, progress=_PROGRESS.value)
-    finished[name] = r.finished
-    if not r.finished:
-      break
-  if _EXPORT.value:
-    from cotdiff_jax.train import release
-    for name, stage, s in plan:
-      if finished.get(name):
-        out = os.path.join(_EXPORT.value, name)
-        m = release.export(train_cfg.stage_dirs(s, stage)[0], out, _EXPORT_DTYPE.value, 'ema')
-        print(f'[train_all] release {name}: step {m["steps"]}, {m["num_params"]} params -> {out}', flush=True)
+  finished = run_pipeline(plan, source, resume=_RESUME.value, deadline=deadline, export_dir=_EXPORT.value,
+                          export_dtype=_EXPORT_DTYPE.value, progress=_PROGRESS.value, command=cli.command_line())
   write_oracle_stats(c, source)
   todo = [n for n, _, _ in plan if not finished.get(n)]
   print(f'[train_all] {time.time() - t0:.0f} s; finished: {[n for n in finished if finished[n]]}; '

@@ -298,3 +298,19 @@ def test_heatmap_receptive_field(dilations, reach):
   g = jax.grad(lambda x: net.apply(params, x)['x0'][0, r])(x)
   rows = np.nonzero(np.abs(np.asarray(g[0])).sum(axis=(1, 2)) > 0)[0]
   assert rows.min() == r - reach and rows.max() == r + reach
+
+
+def test_patch_pointer_scores_the_pixels_under_each_token():
+  """Token k of an h x w grid scores exactly the p x p pixels of patch k (row-major), so the abstract
+  baseline's pick / place maps point where its top-view tokens sit."""
+  p, h, w, d = 4, 3, 5, 8
+  net = policy.PatchPointer(p)
+  tokens = jnp.zeros((1, h * w, d))
+  params = net.init(jax.random.PRNGKey(0), tokens, h * p, w * p)
+  k = 7                                                    # row 1, column 2 of the token grid
+  g = jax.grad(lambda t: net.apply(params, t, h * p, w * p)[0, 1 * p + 2, 2 * p + 3, 0])(
+      jax.random.normal(jax.random.PRNGKey(1), (1, h * w, d)))
+  touched = np.nonzero(np.abs(np.asarray(g[0])).sum(-1) > 0)[0]
+  assert touched.tolist() == [k]
+  logits = policy.pick_place_logits(jnp.zeros((2, h * p, w * p, 2)).at[:, 5, 9, 1].set(50.0), h * p, w * p)
+  assert int(jnp.argmax(logits['x1'][0])) == 5 and int(jnp.argmax(logits['y1'][0])) == 9

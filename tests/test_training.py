@@ -196,3 +196,24 @@ def test_susie_variants_drop_alignment_and_use_subprompts():
   p = stages.step_prompt(b, subprompt=True)
   assert p.tokens.shape == (2, 6) and (p.tokens[:, :3] == 9).all() and not p.mask[:, 3:].any()
   assert (stages.step_prompt(b, subprompt=False).tokens == 7).all()
+
+
+def test_train_all_exports_each_stage_before_the_next_one_runs(tmp_path, monkeypatch):
+  """A later stage that dies (a lent machine taken back, a call's timeout) leaves the finished stages'
+  releases on disk: train_all exports each stage as soon as it is done, not after the whole run."""
+  from experiments import train_all
+  c = tiny(tmp_path / 'w')
+  plan = [(n, *T.pipeline_stage(c, n)) for n in ('policy', 'abstract')]
+  real = loop.run_stage
+
+  def dies_on_abstract(s, stage, **kw):
+    if s.policy.head == 'abstract':
+      raise RuntimeError('machine taken back')
+    return real(s, stage, **kw)
+
+  monkeypatch.setattr(loop, 'run_stage', dies_on_abstract)
+  src = source.make_source(c, c.per_device_batch)
+  with pytest.raises(RuntimeError, match='taken back'):
+    train_all.run_pipeline(plan, src, export_dir=str(tmp_path / 'rel'), progress=False)
+  params, manifest = release.load_release(str(tmp_path / 'rel' / 'policy'))
+  assert manifest['steps'] == c.steps and not os.path.exists(tmp_path / 'rel' / 'abstract')

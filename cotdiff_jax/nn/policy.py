@@ -15,7 +15,8 @@ Order 0 (round, or push primitives where yaws are ignored) gives the yaw terms z
 GoalPolicy(obs, subgoal): obs and subgoal u8 [B, V, H, W, 3], stacked along channels per view (their
 difference is what the policy must act on), a strided conv torso shared over views, flattened, an MLP.
 AbstractPlanner(obs, prompt): the planner's encoder classes (V, prompt encoder, a fusion transformer)
-with a learned readout token, then the same ActionHead; no subgoal images.
+with a learned readout token, then the same ActionHead; no subgoal images. With `spatial`, pick and
+place xy come from the fused top-view patch tokens instead (PatchPointer), yaws from the readout.
 """
 from __future__ import annotations
 
@@ -160,15 +161,26 @@ class TopHeatmap(nn.Module):
     for d in self.dilations:
       h = nn.gelu(nn.Conv(self.width, (3, 3), kernel_dilation=(d, d), dtype=self.dtype)(h))
     h = nn.Conv(2, (1, 1), dtype=self.dtype)(h).astype(jnp.float32)
-    b = h.shape[0]
-    # Half-pixel-centred resize: bin k of n over the workspace has its centre where pixel row/col k of an
-    # n-pixel image would, so the bins follow docs/architecture.md's pixel convention at any size.
-    h = jax.image.resize(h, (b, self.bins_x, self.bins_y, 2), 'linear')
-    out = {}
-    for i, (kx, ky) in enumerate((('x0', 'y0'), ('x1', 'y1'))):
-      out[kx] = jax.nn.logsumexp(h[..., i], axis=2)
-      out[ky] = jax.nn.logsumexp(h[..., i], axis=1)
-    return out
+    return pick_place_logits(h, self.bins_x, self.bins_y)
+
+
+def pick_place_logits(heatmap, bins_x: int, bins_y: int):
+  """f32 [B, H, W, 2] top-view pick / place score maps -> {'x0', 'y0', 'x1', 'y1'} logits.
+
+  The top view is orthographic with rows along x and columns along y, so each map, resized to
+  bins_x x bins_y, is a joint distribution over (x bin, y bin); x and y logits are its log-marginals.
+  """
+  chex.assert_rank(heatmap, 4)
+  chex.assert_axis_dimension(heatmap, 3, 2)
+  b = heatmap.shape[0]
+  # Half-pixel-centred resize: bin k of n over the workspace has its centre where pixel row/col k of an
+  # n-pixel image would, so the bins follow docs/architecture.md's pixel convention at any size.
+  h = jax.image.resize(heatmap.astype(jnp.float32), (b, bins_x, bins_y, 2), 'linear')
+  out = {}
+  for i, (kx, ky) in enumerate((('x0', 'y0'), ('x1', 'y1'))):
+    out[kx] = jax.nn.logsumexp(h[..., i], axis=2)
+    out[ky] = jax.nn.logsumexp(h[..., i], axis=1)
+  return out
 
 
 def policy_loss(logits, action, symmetry_order, layout, weight=None):
@@ -223,6 +235,11 @@ class AbstractPlanner(nn.Module):
   bins_y: int
   bins_yaw: int
   dtype: jnp.dtype = jnp.float32
+  # True: pick / place xy are pointed at by the fused top-view patch tokens (PatchPointer), as VIMA's
+  # action decoder points at object tokens; False: every coordinate from the readout token (the flat
+  # head of releases made before this existed, which memorises positions: docs/training.md, session 9).
+  spatial: bool = False
+  heatmap_view: int = 0
 
   def setup(self):
     self.vision = vision.VisionEncoder(self.width, self.patch, self.vision_depth, self.heads,
@@ -232,7 +249,10 @@ class AbstractPlanner(nn.Module):
                                            self.prompt_len, self.dtype)
     self.fusion = layers.Fusion(self.fusion_depth, self.heads, self.dtype)
     self.readout = self.param('readout', nn.initializers.normal(0.02), (1, 1, self.width), jnp.float32)
-    self.head = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype)
+    self.head = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype,
+                           xy=not self.spatial)
+    if self.spatial:
+      self.pointer = PatchPointer(self.patch, self.dtype)
 
   def __call__(self, obs, tokens, img_ref, mask, bank_images, bank_mask):
     p = encode_prompt(self.vision, self.image_pool, self.prompt, self.max_images,
@@ -243,7 +263,33 @@ class AbstractPlanner(nn.Module):
     x = jnp.concatenate([r, vo, p], 1)
     m = jnp.concatenate([jnp.ones((b, 1 + vo.shape[1]), bool), mask], 1)
     x = self.fusion(x, m)
-    return self.head(x[:, 0])
+    out = self.head(x[:, 0])
+    if self.spatial:
+      hh, ww = obs.shape[2:4]
+      n = (hh // self.patch) * (ww // self.patch)
+      top = x[:, 1 + self.heatmap_view * n: 1 + (self.heatmap_view + 1) * n]
+      out.update(pick_place_logits(self.pointer(top, hh, ww), self.bins_x, self.bins_y))
+    return out
+
+
+class PatchPointer(nn.Module):
+  """Fused patch tokens [B, h*w, D] of one view -> f32 [B, H, W, 2] pick / place score maps.
+
+  Each token scores the patch x patch pixels it covers (a linear map, then a pixel shuffle), so where to
+  pick and place is read where the token sits, not memorised per position by a flat layer.
+  """
+  patch: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, tokens, height: int, width: int):
+    p = self.patch
+    h, w = height // p, width // p
+    chex.assert_shape(tokens, (None, h * w, None))
+    b = tokens.shape[0]
+    s = nn.Dense(p * p * 2, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(tokens)).astype(jnp.float32)
+    s = s.reshape(b, h, w, p, p, 2).transpose(0, 1, 3, 2, 4, 5)
+    return s.reshape(b, h * p, w * p, 2)
 
 
 def encode_prompt(vision_enc, image_pool, prompt_enc, max_images, tokens, img_ref, mask, bank_images,

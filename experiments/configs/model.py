@@ -55,7 +55,10 @@ def _base() -> ml_collections.ConfigDict:
       # Dilations 1, 2, 4, 8 see 31 x 31 pixels, more than an object at 64x128: with three plain convs
       # (7 x 7) pick and place collapsed onto one spot on textured bases (docs/training.md, session 8).
       heatmap_width=32, heatmap_dilations=(1, 2, 4, 8)))
-  c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3))
+  # abstract.spatial: pick / place xy pointed at by the fused top-view patch tokens (nn/policy.PatchPointer)
+  # rather than read from the readout token, which memorises positions (tiny A/B, docs/training.md,
+  # session 9: 0.0% -> 3.5%). An absent key (configs saved before it existed) means False.
+  c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3, spatial=True))
   return c
 
 
@@ -116,6 +119,10 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     group, name = f.split('.')
     if not lo <= c[group][name] <= hi:
       bad(f, c[group][name], f'[{lo}, {hi}]')
+  if not isinstance(c.abstract.get('spatial', False), bool):
+    bad('abstract.spatial', c.abstract.spatial, 'True or False')
+  if c.abstract.get('spatial', False) and 'top' not in views:
+    bad('abstract.spatial', True, "False unless views include 'top'")
   if not 1 <= c.prompt.max_images <= c.prompt_len:
     bad('prompt.max_images', c.prompt.max_images, f'[1, prompt_len={c.prompt_len}]')
   u = c.unet
