@@ -127,6 +127,7 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
   from cotdiff_jax.metrics import fid as fidlib, instruction as instrlib, probe as probelib
   from envs.tabletop import config as envcfg
   gen, ref, ground, curves = {}, {}, {}, {}
+  gt_done = set()
   for (method, task, level, seed), (a, _) in recs.items():
     if method in ('oracle_subgoal', 'abstract') or 'subgoals' not in a:
       continue
@@ -134,27 +135,16 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
     if gt is None:
       continue
     fam = envcfg.FAMILY_OF_TASK[task]
+    if (task, level, seed) not in gt_done:
+      # The same scores of the oracle's own keyframes: the probe's and the contrastive model's ceiling
+      # on these episodes, without which a planner's numbers cannot be read.
+      gt_done.add((task, level, seed))
+      _score_chain(GT_ROW, fam, gt, gt, gt, nets, ground, curves, probelib, instrlib)
+    _score_chain(method, fam, a, gt, a, nets, ground, curves, probelib, instrlib)
     v = a['valid'].astype(bool)
     key = (method, fam)
     gen.setdefault(key, []).append(a['subgoals'][v])
     ref.setdefault(key, []).append(gt['subgoals'][gt['valid'].astype(bool)])
-    # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
-    both = v & gt['valid'].astype(bool)
-    e_idx, t_idx = np.nonzero(both)
-    if e_idx.size:
-      kp = gt['obj_pos'].shape[2]
-      res = probelib.state_grounded_score(nets['decode_fn'], a['subgoals'][e_idx, t_idx],
-                                          a['shape'][e_idx], a['texture'][e_idx],
-                                          gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
-      ground.setdefault(key, []).append(res['matched'])
-    ok = gt['success'].astype(bool)
-    if ok.any():
-      last = gt['steps'][ok].astype(int)
-      final = gt['observations'][ok][np.arange(ok.sum()), last]
-      prompt = {k: a[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
-      prompt['valid'] = v[ok]
-      r = instrlib.normalized_scores(nets['score_fn'], a['subgoals'][ok], final, prompt)
-      curves.setdefault(method, []).append(r['ratio'])
   rows = []
   for key in sorted(gen):
     g, r = np.concatenate(gen[key]), np.concatenate(ref[key])
@@ -165,6 +155,11 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
     rows.append(dict(method=key[0], family=key[1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
                      kid=f['kid'], kid_std=f['kid_std'], kid_subset=f['kid_subset'],
                      grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
+  for (method, fam), parts in sorted(ground.items()):
+    if method == GT_ROW:
+      m = np.concatenate(parts)
+      rows.append(dict(method=GT_ROW, family=fam, grounded=float(m.mean()) if m.size else float('nan'),
+                       grounded_n=int(m.size)))
   mean_curves = {}
   for method, parts in curves.items():
     width = max(p.shape[1] for p in parts)
@@ -175,6 +170,32 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
   return rows, mean_curves
 
 
+GT_ROW = 'oracle keyframes (reference)'
+
+
+def _score_chain(name, fam, chain, gt, prompts, nets, ground, curves, probelib, instrlib) -> None:
+  """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`) against
+  the oracle's positions and final observation in the same episodes (`gt`); prompts from `prompts`."""
+  v = chain['valid'].astype(bool)
+  # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
+  both = v & gt['valid'].astype(bool)
+  e_idx, t_idx = np.nonzero(both)
+  if e_idx.size:
+    kp = gt['obj_pos'].shape[2]
+    res = probelib.state_grounded_score(nets['decode_fn'], chain['subgoals'][e_idx, t_idx],
+                                        prompts['shape'][e_idx], prompts['texture'][e_idx],
+                                        gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
+    ground.setdefault((name, fam), []).append(res['matched'])
+  ok = gt['success'].astype(bool)
+  if ok.any():
+    last = gt['steps'][ok].astype(int)
+    final = gt['observations'][ok][np.arange(ok.sum()), last]
+    prompt = {k: prompts[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
+    prompt['valid'] = v[ok]
+    r = instrlib.normalized_scores(nets['score_fn'], chain['subgoals'][ok], final, prompt)
+    curves.setdefault(name, []).append(r['ratio'])
+
+
 def fidelity_table(rows: list[dict], nets: dict) -> str:
   from cotdiff_jax.metrics import fid as fidlib
   if not rows:
@@ -182,6 +203,9 @@ def fidelity_table(rows: list[dict], nets: dict) -> str:
   lines = ['| method | family | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
            '|---|---|---|---|---|---|']
   for r in rows:
+    if r['method'] == GT_ROW:   # the probe's own accuracy on the oracle's keyframes; no FID against itself
+      lines.append(f"| {r['method']} | {r['family']} | - | - | - | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
+      continue
     lines.append(f"| {r['method']} | {r['family']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])} "
                  f"| {r['n_gen']} / {r['n_ref']} | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
   return '\n'.join(lines)

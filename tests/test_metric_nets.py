@@ -240,6 +240,11 @@ def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
   assert featlib.FEATURE_NAME in text and instrlib.CONTRASTIVE_NAME in text
   assert summary['nets']['features']['sha256'][:16] in text
   assert '| cotdiff | rearrange |' in text and '50.0 ± 5.0' in text and 'planner: 10' in text
+  # The oracle's own keyframes as the reference: its last keyframe is the final goal image, so its
+  # instruction-following ratio there is exactly 1, and the probe's score of it is a number, not n/a.
+  ref = [l for l in text.splitlines() if l.startswith(f'| {report.GT_ROW} |')]
+  assert len(ref) == 2 and ref[1].endswith(f'1.000 (n={chains["frames"].shape[0]}) |')
+  assert ref[0].startswith(f'| {report.GT_ROW} | rearrange | - | - | - | ') and 'n/a' not in ref[0]
   for fig in ('fig4_chains_cotdiff.png', 'fig5_instruction_following.png', 'fig6_generalization.png'):
     with open(tmp_path / 'img' / fig, 'rb') as f:
       assert f.read(8) == b'\x89PNG\r\n\x1a\n'
