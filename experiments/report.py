@@ -122,8 +122,9 @@ def _gt_for(recs: dict, method: str, task: str, level: str, seed: int):
 
 
 def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
-  """Per (method, family): FID / KID of subgoals against the oracle's, the state-grounded score;
-  and per method the per-step normalized instruction-following curve."""
+  """Per (method, family, level): FID / KID of subgoals against the oracle's, the state-grounded score;
+  and per method and level the per-step normalized instruction-following curve (levels are never pooled:
+  an L3 episode's subgoals are not L1's)."""
   from cotdiff_jax.metrics import fid as fidlib, instruction as instrlib, probe as probelib
   from envs.tabletop import config as envcfg
   gen, ref, ground, curves = {}, {}, {}, {}
@@ -134,15 +135,15 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
     gt = _gt_for(recs, method, task, level, seed)
     if gt is None:
       continue
-    fam = envcfg.FAMILY_OF_TASK[task]
+    grp = (envcfg.FAMILY_OF_TASK[task], level)
     if (task, level, seed) not in gt_done:
       # The same scores of the oracle's own keyframes: the probe's and the contrastive model's ceiling
       # on these episodes, without which a planner's numbers cannot be read.
       gt_done.add((task, level, seed))
-      _score_chain(GT_ROW, fam, gt, gt, gt, nets, ground, curves, probelib, instrlib)
-    _score_chain(method, fam, a, gt, a, nets, ground, curves, probelib, instrlib)
+      _score_chain(GT_ROW, grp, gt, gt, gt, nets, ground, curves, probelib, instrlib)
+    _score_chain(method, grp, a, gt, a, nets, ground, curves, probelib, instrlib)
     v = a['valid'].astype(bool)
-    key = (method, fam)
+    key = (method, grp)
     gen.setdefault(key, []).append(a['subgoals'][v])
     ref.setdefault(key, []).append(gt['subgoals'][gt['valid'].astype(bool)])
   rows = []
@@ -152,13 +153,13 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
       continue
     f = fidlib.fid_and_kid(nets['feature_fn'](g), nets['feature_fn'](r))
     m = np.concatenate(ground[key]) if key in ground else np.zeros(0, bool)
-    rows.append(dict(method=key[0], family=key[1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
+    rows.append(dict(method=key[0], family=key[1][0], level=key[1][1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
                      kid=f['kid'], kid_std=f['kid_std'], kid_subset=f['kid_subset'],
                      grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
-  for (method, fam), parts in sorted(ground.items()):
+  for (method, (fam, level)), parts in sorted(ground.items()):
     if method == GT_ROW:
       m = np.concatenate(parts)
-      rows.append(dict(method=GT_ROW, family=fam, grounded=float(m.mean()) if m.size else float('nan'),
+      rows.append(dict(method=GT_ROW, family=fam, level=level, grounded=float(m.mean()) if m.size else float('nan'),
                        grounded_n=int(m.size)))
   mean_curves = {}
   for method, parts in curves.items():
@@ -173,7 +174,7 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
 GT_ROW = 'oracle keyframes (reference)'
 
 
-def _score_chain(name, fam, chain, gt, prompts, nets, ground, curves, probelib, instrlib) -> None:
+def _score_chain(name, grp, chain, gt, prompts, nets, ground, curves, probelib, instrlib) -> None:
   """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`) against
   the oracle's positions and final observation in the same episodes (`gt`); prompts from `prompts`."""
   v = chain['valid'].astype(bool)
@@ -185,7 +186,7 @@ def _score_chain(name, fam, chain, gt, prompts, nets, ground, curves, probelib, 
     res = probelib.state_grounded_score(nets['decode_fn'], chain['subgoals'][e_idx, t_idx],
                                         prompts['shape'][e_idx], prompts['texture'][e_idx],
                                         gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
-    ground.setdefault((name, fam), []).append(res['matched'])
+    ground.setdefault((name, grp), []).append(res['matched'])
   ok = gt['success'].astype(bool)
   if ok.any():
     last = gt['steps'][ok].astype(int)
@@ -193,20 +194,20 @@ def _score_chain(name, fam, chain, gt, prompts, nets, ground, curves, probelib, 
     prompt = {k: prompts[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
     prompt['valid'] = v[ok]
     r = instrlib.normalized_scores(nets['score_fn'], chain['subgoals'][ok], final, prompt)
-    curves.setdefault(name, []).append(r['ratio'])
+    curves.setdefault(name if grp[1] == 'L1' else f'{name} {grp[1]}', []).append(r['ratio'])
 
 
 def fidelity_table(rows: list[dict], nets: dict) -> str:
   from cotdiff_jax.metrics import fid as fidlib
   if not rows:
     return '_No generated subgoals with matching oracle_subgoal records: nothing to compare._'
-  lines = ['| method | family | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
-           '|---|---|---|---|---|---|']
+  lines = ['| method | family | level | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
+           '|---|---|---|---|---|---|---|']
   for r in rows:
     if r['method'] == GT_ROW:   # the probe's own accuracy on the oracle's keyframes; no FID against itself
-      lines.append(f"| {r['method']} | {r['family']} | - | - | - | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
+      lines.append(f"| {r['method']} | {r['family']} | {r['level']} | - | - | - | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
       continue
-    lines.append(f"| {r['method']} | {r['family']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])} "
+    lines.append(f"| {r['method']} | {r['family']} | {r['level']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])} "
                  f"| {r['n_gen']} / {r['n_ref']} | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
   return '\n'.join(lines)
 

@@ -224,9 +224,10 @@ def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
   rec_dir, eval_dir = tmp_path / 'records', tmp_path / 'evals'
   eval_dir.mkdir()
   for method, noise in (('oracle_subgoal', 0), ('cotdiff', 30)):
-    meta = dict(method=method, task='rearrange', level='L1', split='eval', seed=0)
-    records.save_records(str(rec_dir), records.record_name(method, 'rearrange', 'L1', 0),
-                         _records(method, chains, noise), meta)
+    for level in ('L1', 'L2'):
+      meta = dict(method=method, task='rearrange', level=level, split='eval', seed=0)
+      records.save_records(str(rec_dir), records.record_name(method, 'rearrange', level, 0),
+                           _records(method, chains, noise), meta)
     for level, v in (('L1', 0.5), ('L2', 0.4)):
       with open(eval_dir / f'{method}_{level}.json', 'w') as f:
         json.dump(_eval_json(method, level, v), f)
@@ -240,11 +241,13 @@ def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
   assert featlib.FEATURE_NAME in text and instrlib.CONTRASTIVE_NAME in text
   assert summary['nets']['features']['sha256'][:16] in text
   assert '| cotdiff | rearrange |' in text and '50.0 ± 5.0' in text and 'planner: 10' in text
+  assert '| cotdiff | rearrange | L1 |' in text and '| cotdiff | rearrange | L2 |' in text  # levels not pooled
+  assert '| cotdiff L2 | ' in text
   # The oracle's own keyframes as the reference: its last keyframe is the final goal image, so its
   # instruction-following ratio there is exactly 1, and the probe's score of it is a number, not n/a.
   ref = [l for l in text.splitlines() if l.startswith(f'| {report.GT_ROW} |')]
-  assert len(ref) == 2 and ref[1].endswith(f'1.000 (n={chains["frames"].shape[0]}) |')
-  assert ref[0].startswith(f'| {report.GT_ROW} | rearrange | - | - | - | ') and 'n/a' not in ref[0]
+  assert len(ref) == 3 and ref[-1].endswith(f'1.000 (n={chains["frames"].shape[0]}) |')
+  assert ref[0].startswith(f'| {report.GT_ROW} | rearrange | L1 | - | - | - | ') and 'n/a' not in ref[0]
   for fig in ('fig4_chains_cotdiff.png', 'fig5_instruction_following.png', 'fig6_generalization.png'):
     with open(tmp_path / 'img' / fig, 'rb') as f:
       assert f.read(8) == b'\x89PNG\r\n\x1a\n'
