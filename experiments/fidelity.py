@@ -2,8 +2,10 @@
 the oracle's keyframes of the same eval episodes, per task family, teacher-forced and autoregressive
 (cotdiff_jax/eval/chains.py says what each means; only the second is what a robot planning from x_0 gets).
 
-  python -m experiments.fidelity --config=experiments/configs/eval.py:gpu --ckpt_dir releases/gpu_h100 \
+  python -m experiments.fidelity --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu \
       --task all --episodes 64 --metric_nets runs/metric_nets --json results/fidelity.json
+  python -m experiments.fidelity --ckpt_dir releases/cpu_tiny_residual --task rearrange --episodes 64 \
+      --metric_nets releases/metric_nets_tiny_768         # the released tiny planner, on a CPU
 
 Features: the benchmark-trained feature net of `experiments.train_metric_nets` (--metric_nets), or
 Inception-v3 when --inception names a weights file (.npz, see cotdiff_jax/metrics/features.py); every
