@@ -125,7 +125,7 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
   """Per (method, family, level): FID / KID of subgoals against the oracle's, the state-grounded score;
   and per method and level the per-step normalized instruction-following curve (levels are never pooled:
   an L3 episode's subgoals are not L1's)."""
-  from cotdiff_jax.metrics import fid as fidlib, instruction as instrlib, probe as probelib
+  from cotdiff_jax.metrics import fid as fidlib
   from envs.tabletop import config as envcfg
   gen, ref, ground, curves = {}, {}, {}, {}
   gt_done = set()
@@ -140,8 +140,8 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
       # The same scores of the oracle's own keyframes: the probe's and the contrastive model's ceiling
       # on these episodes, without which a planner's numbers cannot be read.
       gt_done.add((task, level, seed))
-      _score_chain(GT_ROW, grp, gt, gt, gt, nets, ground, curves, probelib, instrlib)
-    _score_chain(method, grp, a, gt, a, nets, ground, curves, probelib, instrlib)
+      _score_chain(GT_ROW, grp, gt, gt, nets, ground, curves)
+    _score_chain(method, grp, a, gt, nets, ground, curves)
     v = a['valid'].astype(bool)
     key = (method, grp)
     gen.setdefault(key, []).append(a['subgoals'][v])
@@ -174,9 +174,11 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
 GT_ROW = 'oracle keyframes (reference)'
 
 
-def _score_chain(name, grp, chain, gt, prompts, nets, ground, curves, probelib, instrlib) -> None:
-  """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`) against
-  the oracle's positions and final observation in the same episodes (`gt`); prompts from `prompts`."""
+def _score_chain(name, grp, chain, gt, nets, ground, curves) -> None:
+  """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`, which
+  also holds the episodes' prompts) against the oracle's positions and final observation in the same
+  episodes (`gt`), appended to ground[(name, grp)] and the curve of name (and level)."""
+  from cotdiff_jax.metrics import instruction as instrlib, probe as probelib
   v = chain['valid'].astype(bool)
   # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
   both = v & gt['valid'].astype(bool)
@@ -184,14 +186,14 @@ def _score_chain(name, grp, chain, gt, prompts, nets, ground, curves, probelib, 
   if e_idx.size:
     kp = gt['obj_pos'].shape[2]
     res = probelib.state_grounded_score(nets['decode_fn'], chain['subgoals'][e_idx, t_idx],
-                                        prompts['shape'][e_idx], prompts['texture'][e_idx],
+                                        chain['shape'][e_idx], chain['texture'][e_idx],
                                         gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
     ground.setdefault((name, grp), []).append(res['matched'])
   ok = gt['success'].astype(bool)
   if ok.any():
     last = gt['steps'][ok].astype(int)
     final = gt['observations'][ok][np.arange(ok.sum()), last]
-    prompt = {k: prompts[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
+    prompt = {k: chain[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
     prompt['valid'] = v[ok]
     r = instrlib.normalized_scores(nets['score_fn'], chain['subgoals'][ok], final, prompt)
     curves.setdefault(name if grp[1] == 'L1' else f'{name} {grp[1]}', []).append(r['ratio'])
