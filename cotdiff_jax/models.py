@@ -6,7 +6,8 @@
 
 Planner (V, prompt encoder, S, D, E share one parameter tree; the top-level keys name the parts, so an
 optimiser can freeze or re-weight them with optax.multi_transform):
-    models.encode_prompt(pp, prompt) -> (prompt_tokens [B, L, D], prompt_mask bool [B, L])
+    models.encode_prompt(pp, prompt) -> (prompt_tokens [B, L', D], prompt_mask bool [B, L'])
+        (L' = L + max_images * V*gh*gw with prompt.image_grid = (gh, gw), else L)
     models.condition(pp, x0, xi, prompt) -> Condition(z_align, prompt_tokens, prompt_mask)
     models.episode_context(pp, x0, prompt) -> EpisodeContext(v0, prompt_tokens, prompt_mask), reused by
         models.condition(pp, None, xi, None, context) at every plan step of an episode
@@ -71,15 +72,15 @@ class EpisodeContext:
   """What the planner's condition computes from x_0 and the prompt alone, once per episode: the closed
   loop re-plans from the same (x_0, P) at every step, and these are most of S's cost (docs/benchmarks.md)."""
   v0: jax.Array             # V(x_0) [B, Na, D]
-  prompt_tokens: jax.Array  # [B, L, D]
-  prompt_mask: jax.Array    # bool [B, L]
+  prompt_tokens: jax.Array  # [B, L', D]
+  prompt_mask: jax.Array    # bool [B, L']
 
 
 @struct.dataclass
 class Condition:
   z_align: jax.Array        # [B, Na, D]
-  prompt_tokens: jax.Array  # [B, L, D]
-  prompt_mask: jax.Array    # bool [B, L]
+  prompt_tokens: jax.Array  # [B, L', D]
+  prompt_mask: jax.Array    # bool [B, L']
 
 
 class Planner(nn.Module):
@@ -94,18 +95,24 @@ class Planner(nn.Module):
     self.vision = vision.VisionEncoder(d, c.vision.patch, c.vision.depth, c.heads, nv, dt)
     self.image_pool = prompt_lib.ImagePool(d, dt)
     self.prompt = prompt_lib.PromptEncoder(c.vocab_size, d, c.prompt.depth, c.heads, c.prompt_len, dt)
+    grid = image_grid(c)
+    self.image_grid = (prompt_lib.ImageGrid(nv, vision.patch_grid(c.height, c.width, c.vision.patch), grid, d, dt)
+                       if grid else None)
     self.align = alignment.TripleAlignment(c.align.fusion_depth, c.align.progress_depth,
                                            c.align.cross_depth, c.heads, dt)
     self.mask_head = mask_head.MaskHead(nv, vision.patch_grid(c.height, c.width, c.vision.patch),
                                         c.mask_head.hidden, dt)
     u = c.unet
+    # .get: configs saved before unet.spatial_align existed mean off.
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
-                          u.frame_concat, u.stem, dt)
+                          u.frame_concat, u.stem, dt,
+                          align_grid=(vision.patch_grid(c.height, c.width, c.vision.patch)
+                                      if u.get('spatial_align', False) else ()))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
     return policy.encode_prompt(self.vision, self.image_pool, self.prompt, self.cfg.prompt.max_images,
-                                tokens, img_ref, mask, bank_images, bank_mask)
+                                tokens, img_ref, mask, bank_images, bank_mask, self.image_grid)
 
   def align_tokens(self, x0, xi, ptok, pmask):
     return self.align(self.vision(x0), self.vision(xi), ptok, pmask)
@@ -126,14 +133,15 @@ class Planner(nn.Module):
     ctx = jnp.concatenate([z_align + seg[0], ptok.astype(z_align.dtype) + seg[1]], 1)
     na = z_align.shape[1]
     ctx_mask = jnp.concatenate([jnp.broadcast_to(~drop[:, 1:2], (b, na)), pmask & ~drop[:, 2:3]], 1)
-    return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0])
+    spatial = jnp.where(drop[:, 1:2, None], 0, z_align) if self.unet.align_grid else None
+    return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0], spatial)
 
   def __call__(self, x0, xi, x_t, t, direction, tokens, img_ref, mask, bank_images, bank_mask):
     """Touches every part once (used by init)."""
-    ptok = self.encode_prompt(tokens, img_ref, mask, bank_images, bank_mask)
-    za = self.align_tokens(x0, xi, ptok, mask)
+    ptok, pmask = self.encode_prompt(tokens, img_ref, mask, bank_images, bank_mask)
+    za = self.align_tokens(x0, xi, ptok, pmask)
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
-    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, mask, direction, drop)
+    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop)
 
 
 TREES = ('planner', 'policy', 'abstract')   # the parameter trees of Models.init
@@ -192,9 +200,8 @@ class Models:
     return self.planner.apply({'params': params}, *args, method=method)
 
   def encode_prompt(self, params, prompt: Prompt):
-    tok = self._apply(params, prompt.tokens, prompt.img_ref, prompt.mask, prompt.bank_images,
-                      prompt.bank_mask, method=Planner.encode_prompt)
-    return tok, prompt.mask
+    return self._apply(params, prompt.tokens, prompt.img_ref, prompt.mask, prompt.bank_images,
+                       prompt.bank_mask, method=Planner.encode_prompt)
 
   def episode_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
     ptok, pmask = self.encode_prompt(params, prompt)
@@ -278,6 +285,11 @@ def to_uint8(images):
   return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
 
 
+def image_grid(cfg) -> tuple:
+  """cfg.prompt.image_grid as a tuple; () (off) for configs saved before the key existed."""
+  return tuple(int(g) for g in cfg.prompt.get('image_grid', ()))
+
+
 def make_models(cfg) -> Models:
   dt = layers.compute_dtype(cfg.dtype)
   nv = len(cfg.views)
@@ -297,7 +309,8 @@ def make_models(cfg) -> Models:
   abstract = policy.AbstractPlanner(
       nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
       a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
-      spatial=spatial, heatmap_view=tuple(cfg.views).index('top') if spatial else 0)
+      spatial=spatial, heatmap_view=tuple(cfg.views).index('top') if spatial else 0,
+      image_grid=image_grid(cfg), patch_grid=vision.patch_grid(cfg.height, cfg.width, cfg.vision.patch))
   return Models(cfg=cfg, planner=Planner(cfg), policy=pol, abstract=abstract,
                 schedule=schedules.make_schedule(cfg.diffusion.schedule, cfg.diffusion.num_steps),
                 layout=policy.bin_layout(p, assets.WORKSPACE_X, assets.WORKSPACE_Y))

@@ -314,3 +314,69 @@ def test_patch_pointer_scores_the_pixels_under_each_token():
   assert touched.tolist() == [k]
   logits = policy.pick_place_logits(jnp.zeros((2, h * p, w * p, 2)).at[:, 5, 9, 1].set(50.0), h * p, w * p)
   assert int(jnp.argmax(logits['x1'][0])) == 5 and int(jnp.argmax(logits['y1'][0])) == 9
+
+
+def test_image_grid_tokens_are_local_and_padding_free():
+  """prompt.image_grid: each grid token pools only its own cell of one view, padded image slots add
+  nothing, and the scene's layout reaches the planner's and the baseline's prompt tokens."""
+  from cotdiff_jax.nn import prompt as prompt_nn
+  grid = prompt_nn.ImageGrid(2, (4, 8), (2, 4), 8)
+  tok = jax.random.normal(jax.random.PRNGKey(0), (1, 2 * 4 * 8, 8))
+  gp = grid.init(jax.random.PRNGKey(1), tok)
+  ref = grid.apply(gp, tok)
+  assert ref.shape == (1, 2 * 2 * 4, 8)
+  # Patch (row 1, col 2) of view 1 lies in cell (0, 1) of view 1: only grid token 1*8 + 0*4 + 1 moves.
+  moved = grid.apply(gp, tok.at[0, 32 + 1 * 8 + 2].add(jnp.arange(8.0)))  # not a constant: LayerNorm
+  changed = np.flatnonzero(np.abs(np.asarray(moved - ref)).max(-1)[0] > 1e-6)
+  assert changed.tolist() == [9]
+
+  c = tiny_cfg()
+  c.prompt.image_grid = (2, 4)
+  validate_model_config(c)
+  m = models_lib.make_models(c)
+  params = random_params(m, jax.random.PRNGKey(4))
+  prompt = make_prompt(jax.random.PRNGKey(5))
+  xi = images(jax.random.PRNGKey(6))
+  enc = jax.jit(lambda p, pr: m.encode_prompt(p, pr))
+  act = jax.jit(lambda p, x, pr: m.abstract_apply(p, x, pr))
+  tok, mask = enc(params['planner'], prompt)
+  g = 2 * 2 * 4
+  assert tok.shape == (B, L + 3 * g, c.token_width) and mask.shape == (B, L + 3 * g)
+  # Two real image tokens per prompt (slots 0, 1), the third slot is padding: masked and zero.
+  np.testing.assert_array_equal(np.asarray(mask[:, L:]).reshape(B, 3, g).all(-1), [[1, 1, 0]] * B)
+  assert float(jnp.abs(tok[:, L + 2 * g:]).max()) == 0.0
+  a_ref = act(params['abstract'], xi, prompt)
+  # Pixels of a bank slot no valid image token points at (slot 2 in example 0) change nothing ...
+  junk = prompt.replace(bank_images=prompt.bank_images.at[0, 2].set(0))
+  np.testing.assert_allclose(enc(params['planner'], junk)[0][0], tok[0], atol=1e-5)
+  # ... while mirroring the goal scene (same pixels, other places) changes the encoded prompt and the
+  # baseline's action: the one-token pool of a scene is nearly blind to this.
+  flip = prompt.replace(bank_images=prompt.bank_images.at[:, 0].set(prompt.bank_images[:, 0, :, :, ::-1]))
+  assert float(jnp.abs(enc(params['planner'], flip)[0] - tok).max()) > 1e-3
+  a_flip = act(params['abstract'], xi, flip)
+  assert max(float(jnp.abs(a_flip[k] - a_ref[k]).max()) for k in a_ref) > 1e-4
+
+
+def test_spatial_align_lands_on_its_patch_and_drops_with_align():
+  """unet.spatial_align: a change of z_align at one patch moves E's output mostly at that patch's pixels,
+  and dropping 'align' (guidance, the SuSIE rows) removes z_align's effect entirely."""
+  c = tiny_cfg()
+  c.unet.spatial_align = True
+  validate_model_config(c)
+  m = models_lib.make_models(c)
+  pp = random_params(m, jax.random.PRNGKey(7))['planner']
+  data, prompt = batch(jax.random.PRNGKey(8))
+  cond = m.condition(pp, data['x0'], data['xi'], prompt)
+  x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
+  t = jnp.array([3, 17])
+  run = jax.jit(lambda za, drop: m.unet_apply(pp, x_t, t, data['xi'], za, cond.prompt_tokens, cond.prompt_mask,
+                                              0, drop=drop))
+  keep = jnp.zeros((B, 3), bool)
+  ref = run(cond.z_align, keep)
+  # Patch (row 0, col 1) of the top view covers pixels [0:4, 4:8] (patch 4).
+  za = cond.z_align.at[:, 1].add(3.0 * jax.random.normal(jax.random.PRNGKey(10), (B, c.token_width)))
+  delta = np.abs(np.asarray(run(za, keep) - ref))[:, 0].mean(-1)       # [B, 16, 32], top view
+  near, far = delta[:, 0:4, 4:8].mean(), delta[:, 8:, 16:].mean()
+  assert near > 5 * far, (near, far)
+  drop_align = keep.at[:, 1].set(True)
+  np.testing.assert_allclose(run(za, drop_align), run(cond.z_align, drop_align), atol=1e-6)

@@ -58,15 +58,27 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
   assert losses[-1] < losses[0], losses
 
 
-def test_stage1_trains_only_s_and_d():
+@pytest.mark.parametrize('grid', [(), (2, 4)])
+def test_stage1_trains_only_s_and_d(grid):
   c = tiny()
+  c.model.prompt.image_grid = grid
   models = models_lib.make_models(T.resolve(c))
   # Masks depend only on the tree's structure: shapes suffice (a real init compiles for ~26 s).
   params = jax.eval_shape(lambda: models.init(jax.random.key(0), trees=('planner',)))['planner']
+  assert ('image_grid' in params) == bool(grid)
   mask = stages.trainable_mask('align', params)
   assert all(jax.tree.leaves(mask['align'])) and not any(jax.tree.leaves(mask['unet']))
   frozen2 = stages.trainable_mask('diffusion', params, freeze_align=True)
   assert not any(jax.tree.leaves(frozen2['vision'])) and all(jax.tree.leaves(frozen2['unet']))
+  if grid:  # the prompt's grid tokens belong to S: trained in stage 1, carried into stage 2
+    assert all(jax.tree.leaves(mask['image_grid'])) and not any(jax.tree.leaves(frozen2['image_grid']))
+  fresh = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), params)
+  stage1 = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), params)
+  loaded = stages.load_align(fresh, stage1)
+  for part in stages.ALIGN_PARTS:
+    if part in params:
+      assert all(bool(jnp.all(x == 1)) for x in jax.tree.leaves(loaded[part])), part
+  assert all(bool(jnp.all(x == 0)) for x in jax.tree.leaves(loaded['unet']))
 
 
 def test_resume_equals_no_interruption(tmp_path):

@@ -240,6 +240,10 @@ class AbstractPlanner(nn.Module):
   # head of releases made before this existed, which memorises positions: docs/training.md, session 9).
   spatial: bool = False
   heatmap_view: int = 0
+  # (gh, gw): each prompt image also gives gh x gw pooled patch tokens per view (nn/prompt.ImageGrid);
+  # () = one pooled token per image only (releases made before prompt.image_grid existed).
+  image_grid: tuple = ()
+  patch_grid: tuple = ()
 
   def setup(self):
     self.vision = vision.VisionEncoder(self.width, self.patch, self.vision_depth, self.heads,
@@ -247,6 +251,8 @@ class AbstractPlanner(nn.Module):
     self.image_pool = prompt_lib.ImagePool(self.width, self.dtype)
     self.prompt = prompt_lib.PromptEncoder(self.vocab_size, self.width, self.prompt_depth, self.heads,
                                            self.prompt_len, self.dtype)
+    self.image_grid_enc = (prompt_lib.ImageGrid(self.num_views, self.patch_grid, self.image_grid, self.width,
+                                                self.dtype) if self.image_grid else None)
     self.fusion = layers.Fusion(self.fusion_depth, self.heads, self.dtype)
     self.readout = self.param('readout', nn.initializers.normal(0.02), (1, 1, self.width), jnp.float32)
     self.head = ActionHead(self.bins_x, self.bins_y, self.bins_yaw, self.hidden, self.dtype,
@@ -255,13 +261,13 @@ class AbstractPlanner(nn.Module):
       self.pointer = PatchPointer(self.patch, self.dtype)
 
   def __call__(self, obs, tokens, img_ref, mask, bank_images, bank_mask):
-    p = encode_prompt(self.vision, self.image_pool, self.prompt, self.max_images,
-                      tokens, img_ref, mask, bank_images, bank_mask)
+    p, pmask = encode_prompt(self.vision, self.image_pool, self.prompt, self.max_images,
+                             tokens, img_ref, mask, bank_images, bank_mask, self.image_grid_enc)
     vo = self.vision(obs)
     b = obs.shape[0]
     r = jnp.broadcast_to(self.readout, (b, 1, self.width)).astype(vo.dtype)
     x = jnp.concatenate([r, vo, p], 1)
-    m = jnp.concatenate([jnp.ones((b, 1 + vo.shape[1]), bool), mask], 1)
+    m = jnp.concatenate([jnp.ones((b, 1 + vo.shape[1]), bool), pmask], 1)
     x = self.fusion(x, m)
     out = self.head(x[:, 0])
     if self.spatial:
@@ -293,12 +299,16 @@ class PatchPointer(nn.Module):
 
 
 def encode_prompt(vision_enc, image_pool, prompt_enc, max_images, tokens, img_ref, mask, bank_images,
-                  bank_mask):
-  """Batched prompt arrays -> tokens [B, L, D] (padded positions zero). Shared by planner and baseline."""
+                  bank_mask, image_grid=None):
+  """Batched prompt arrays -> (tokens [B, L', D] with padded positions zero, mask bool [B, L']).
+
+  L' = L, or L + max_images * G with an `image_grid` (nn/prompt.ImageGrid). Shared by planner and baseline."""
   chex.assert_rank([tokens, img_ref, mask], 2)
   chex.assert_rank(bank_images, 6)
   pos, valid, imgs = jax.vmap(prompt_lib.gather_prompt_images, in_axes=(0, 0, 0, 0, 0, None))(
       tokens, img_ref, mask, bank_images, bank_mask, max_images)
   b, m = pos.shape
-  feat = image_pool(vision_enc(imgs.reshape(b * m, *imgs.shape[2:])))
-  return prompt_enc(tokens, mask, feat.reshape(b, m, -1), pos, valid)
+  patches = vision_enc(imgs.reshape(b * m, *imgs.shape[2:]))
+  feat = image_pool(patches).reshape(b, m, -1)
+  grid = None if image_grid is None else image_grid(patches).reshape(b, m, -1, feat.shape[-1])
+  return prompt_enc(tokens, mask, feat, pos, valid, grid)

@@ -10,7 +10,12 @@ runs the shared vision encoder V on them, pools each to ONE token, and `PromptEn
 tokens back to their prompt positions. An IMG token beyond the first M, or pointing at a bank slot with
 bank_mask False, gets no image feature (only its IMG word embedding): size M to the task suite's
 largest prompt (`count_prompt_images` tells, host-side).
-Output: tokens [B, L, D] with padded positions zeroed, and the mask unchanged.
+With `grid` = (gh, gw) (model config prompt.image_grid), each image ALSO gives V*gh*gw spatial tokens:
+its patch tokens average-pooled to a gh x gw grid per view (`ImageGrid`), appended after the L prompt
+positions with the IMG slot's position embedding, so a scene image says where things are and not only
+what is in it (one mean-pooled token cannot: docs/training.md, session 10).
+Output: tokens [B, L + M*G, D] (G = V*gh*gw, 0 without a grid) with padded positions zeroed, and their
+mask [B, L + M*G] (the prompt's mask, then each image's `valid` repeated G times).
 """
 from __future__ import annotations
 
@@ -52,8 +57,27 @@ class ImagePool(nn.Module):
     return layers.Mlp(self.width, self.width, self.dtype)(nn.LayerNorm(dtype=self.dtype)(x))
 
 
+class ImageGrid(nn.Module):
+  """Patch tokens [B, V*h*w, D] -> [B, V*gh*gw, D]: each view's patch grid average-pooled to gh x gw."""
+  num_views: int
+  patch_grid: tuple
+  grid: tuple
+  width: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, tokens):
+    (h, w), (gh, gw) = self.patch_grid, self.grid
+    b, _, d = tokens.shape
+    chex.assert_shape(tokens, (b, self.num_views * h * w, d))
+    x = tokens.reshape(b, self.num_views, gh, h // gh, gw, w // gw, d).mean(axis=(3, 5))
+    x = x.reshape(b, self.num_views * gh * gw, d)
+    return nn.Dense(self.width, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(x))
+
+
 class PromptEncoder(nn.Module):
-  """tokens/mask [B, L], image features [B, M, D] at positions [B, M] (valid [B, M]) -> [B, L, D]."""
+  """tokens/mask [B, L], image features [B, M, D] at positions [B, M] (valid [B, M]), optional grid
+  tokens [B, M, G, D] -> (tokens [B, L + M*G, D], mask [B, L + M*G])."""
   vocab_size: int
   width: int
   depth: int
@@ -62,7 +86,7 @@ class PromptEncoder(nn.Module):
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, tokens, mask, img_feat, img_pos, img_valid):
+  def __call__(self, tokens, mask, img_feat, img_pos, img_valid, grid_feat=None):
     chex.assert_rank([tokens, mask], 2)
     b, length = tokens.shape
     if length > self.max_len:
@@ -74,6 +98,14 @@ class PromptEncoder(nn.Module):
     x = words + scatter(feat, img_pos)
     pos = self.param('pos_embed', nn.initializers.normal(0.02), (self.max_len, self.width), jnp.float32)
     x = x + pos[:length].astype(self.dtype)
+    if grid_feat is not None:
+      m, g = grid_feat.shape[1:3]
+      chex.assert_shape(grid_feat, (b, m, g, self.width))
+      cell = self.param('grid_embed', nn.initializers.normal(0.02), (g, self.width), jnp.float32)
+      slot = pos[jnp.clip(img_pos, 0, self.max_len - 1)]                       # [B, M, D]
+      gx = grid_feat.astype(self.dtype) + cell.astype(self.dtype) + slot[:, :, None].astype(self.dtype)
+      x = jnp.concatenate([x, gx.reshape(b, m * g, self.width)], 1)
+      mask = jnp.concatenate([mask, jnp.repeat(img_valid, g, axis=1)], 1)
     x = layers.zero_padding(x, mask)
     x = layers.Fusion(self.depth, self.heads, self.dtype)(x, mask)
-    return layers.zero_padding(x, mask)
+    return layers.zero_padding(x, mask), mask

@@ -18,6 +18,11 @@ Frame concat (cfg.unet.frame_concat): the conditioning frame is concatenated wit
 z_align (S cross-attends to V(x_i)). Nothing else changes with the switch.
 A space-to-depth stem (cfg.unet.stem) trades full-resolution convolutions for channels: it is what
 keeps the default model near 1.5 GFLOP per forward at 64x128 x 2 views.
+Spatial align (cfg.unet.spatial_align): z_align has one token per patch of x_i, and cross-attention
+alone cannot use that, since the UNet's queries carry no position. With the switch on, z_align is also laid
+out on its patch grid, resized to each down level and added there (zero-initialised, so an untrained
+switch changes nothing): what S says changes at a patch lands on that patch. Dropping 'align' for
+guidance zeroes it (the SuSIE rows, which never see S, get nothing from it).
 A learned null token is always visible in the context, so dropping every condition leaves attention
 well defined (the unconditional branch of guidance).
 """
@@ -73,6 +78,22 @@ class AttnBlock(nn.Module):
     return tok.reshape(bv, h, w, c)
 
 
+def resize_grid(x, size):
+  """[N, h, w, C] -> [N, H, W, C]: nearest upsampling, or mean pooling, by integer factors."""
+  (h, w), (hh, ww) = x.shape[1:3], size
+  for axis, a, big in ((1, h, hh), (2, w, ww)):
+    if big >= a:
+      if big % a:
+        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
+      x = jnp.repeat(x, big // a, axis=axis)
+    else:
+      if a % big:
+        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
+      shape = x.shape[:axis] + (big, a // big) + x.shape[axis + 1:]
+      x = x.reshape(shape).mean(axis=axis + 1)
+  return x
+
+
 def space_to_depth(x, s: int):
   if s == 1:
     return x
@@ -99,9 +120,11 @@ class UNet(nn.Module):
   frame_concat: bool
   stem: int = 2               # space-to-depth factor of the input (1 = none)
   dtype: jnp.dtype = jnp.float32
+  align_grid: tuple = ()      # (h, w) patch grid of z_align: spatial align on; () = off
 
   @nn.compact
-  def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame):
+  def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None):
+    """spatial: [B, V*h*w, D] per-patch tokens (z_align with its drop applied), used when align_grid."""
     chex.assert_rank(x_t, 5)
     b, v, hh, ww, c = x_t.shape
     chex.assert_equal(v, self.num_views)
@@ -130,10 +153,19 @@ class UNet(nn.Module):
       return AttnBlock(self.heads, v, self.dtype, name=name)(x, ctx, ctx_mask)
 
     h = nn.Conv(self.base, (3, 3), dtype=self.dtype, name='conv_in')(h)
+    grid = None
+    if self.align_grid:
+      gh, gw = self.align_grid
+      chex.assert_shape(spatial, (b, v * gh * gw, None))
+      grid = spatial.astype(self.dtype).reshape(b * v, gh, gw, spatial.shape[-1])
+      grid = nn.Dense(self.base, dtype=self.dtype, name='align_in')(nn.LayerNorm(dtype=self.dtype)(grid))
     skips = []
     for lvl, m in enumerate(self.mults):
       for r in range(self.num_res):
         h = ResBlock(self.base * m, self.dtype, name=f'down_{lvl}_{r}')(h, temb)
+        if grid is not None and r == 0:
+          h = h + nn.Dense(h.shape[-1], dtype=self.dtype, kernel_init=nn.initializers.zeros,
+                           name=f'align_add_{lvl}')(resize_grid(grid, h.shape[1:3]))
         if lvl in self.attn_levels:
           h = attn(h, f'down_attn_{lvl}_{r}')
       skips.append(h)

@@ -19,8 +19,9 @@ from cotdiff_jax.diffusion import losses
 from cotdiff_jax.models import Prompt, pad_prompt
 from cotdiff_jax.nn import vision
 
-# The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them.
-ALIGN_PARTS = ('vision', 'image_pool', 'prompt', 'align', 'mask_head')
+# The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them. 'image_grid'
+# exists only with model prompt.image_grid set.
+ALIGN_PARTS = ('vision', 'image_pool', 'image_grid', 'prompt', 'align', 'mask_head')
 
 
 def stage_tree(stage: str, policy_head: str = 'policy') -> str:
@@ -49,6 +50,10 @@ def load_align(planner_params: dict, stage1_params: dict) -> dict:
   """Planner tree with S/D replaced by stage 1's; shapes must match (else ValueError naming the leaf)."""
   out = dict(planner_params)
   for k in ALIGN_PARTS:
+    if k not in planner_params and k not in stage1_params:
+      continue
+    if k not in planner_params:
+      raise ValueError(f'stage-1 parameters have a {k!r} sub-tree this model config lacks')
     if k not in stage1_params:
       raise ValueError(f'stage-1 parameters have no {k!r} sub-tree')
     want = jax.tree_util.tree_leaves_with_path(planner_params[k])

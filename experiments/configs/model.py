@@ -28,11 +28,17 @@ def _base() -> ml_collections.ConfigDict:
   c.token_width = 96             # D: width of V's tokens, prompt tokens and z_align
   c.heads = 4
   c.vision = ml_collections.ConfigDict(dict(patch=8, depth=1))
-  c.prompt = ml_collections.ConfigDict(dict(depth=1, max_images=8))
+  # prompt.image_grid (gh, gw): each prompt image also enters as gh x gw pooled patch tokens per view,
+  # so a scene image tells where objects go; () = one mean-pooled token per image (the releases made
+  # before the key existed; an absent key means ()).
+  c.prompt = ml_collections.ConfigDict(dict(depth=1, max_images=8, image_grid=()))
   c.align = ml_collections.ConfigDict(dict(fusion_depth=1, progress_depth=1, cross_depth=1))
   c.mask_head = ml_collections.ConfigDict(dict(hidden=96))
   c.unet = ml_collections.ConfigDict(dict(
-      base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2))
+      base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
+      # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
+      # key (configs saved before it existed) means False.
+      spatial_align=False))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
@@ -123,6 +129,12 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('abstract.spatial', c.abstract.spatial, 'True or False')
   if c.abstract.get('spatial', False) and 'top' not in views:
     bad('abstract.spatial', True, "False unless views include 'top'")
+  grid = tuple(c.prompt.get('image_grid', ()))
+  ph, pw = c.height // p, c.width // p
+  if grid and (len(grid) != 2 or any(not isinstance(g, int) or g < 1 for g in grid)
+               or ph % grid[0] or pw % grid[1]):
+    bad('prompt.image_grid', grid, f'() or (gh, gw) with gh dividing {ph} and gw dividing {pw} '
+        f'(the patch grid of {c.height}x{c.width} at patch {p})')
   if not 1 <= c.prompt.max_images <= c.prompt_len:
     bad('prompt.max_images', c.prompt.max_images, f'[1, prompt_len={c.prompt_len}]')
   u = c.unet
@@ -143,6 +155,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('unet.heads', u.heads, f'dividing every level width {[u.base * m for m in mults]}')
   if not 1 <= u.num_res <= 4:
     bad('unet.num_res', u.num_res, '[1, 4]')
+  if not isinstance(u.get('spatial_align', False), bool):
+    bad('unet.spatial_align', u.spatial_align, 'True or False')
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion
