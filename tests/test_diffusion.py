@@ -174,3 +174,21 @@ def test_residual_needs_frame_concat():
     model_configs.validate_model_config(cfg)
   cfg.diffusion.residual = False
   model_configs.validate_model_config(cfg)
+
+
+def test_weighted_mse_weighs_pixels_and_ignores_scale():
+  from cotdiff_jax.diffusion import losses
+  key = jax.random.PRNGKey(0)
+  pred = jax.random.normal(key, (2, 2, 4, 8, 3))
+  target = jnp.zeros_like(pred)
+  plain = losses.weighted_mse(pred, target)
+  np.testing.assert_allclose(plain, jnp.mean(pred ** 2), rtol=1e-6)
+  np.testing.assert_allclose(losses.weighted_mse(pred, target, 3.0 * jnp.ones((2, 2, 4, 8))), plain, rtol=1e-6)
+  # Weight only on one pixel: the loss is that pixel's error alone.
+  only = jnp.zeros((2, 2, 4, 8)).at[1, 0, 2, 5].set(1.0)
+  np.testing.assert_allclose(losses.weighted_mse(pred, target, only), jnp.mean(pred[1, 0, 2, 5] ** 2), rtol=1e-6)
+  # 1 + lambda on a changed pixel pulls the loss towards that pixel's error.
+  w = 1.0 + 50.0 * only
+  got = float(losses.weighted_mse(pred, target, w))
+  lo, hi = sorted([float(plain), float(jnp.mean(pred[1, 0, 2, 5] ** 2))])
+  assert lo < got < hi

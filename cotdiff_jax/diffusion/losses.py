@@ -39,10 +39,21 @@ def eq2_output(models, params, cond, x_t, t, cond_frame, direction: int, drop=No
                            direction, drop)
 
 
-def eq2_term(models, params, cond, clean, cond_frame, direction: int, t, key):
+def weighted_mse(pred, target, weight=None):
+  """Mean squared error of [B, V, H, W, C] arrays, each pixel weighted by weight [B, V, H, W] (None = the
+  plain mean); normalised by the weights, so scaling them changes nothing."""
+  se = jnp.mean((pred.astype(jnp.float32) - target) ** 2, axis=-1)
+  if weight is None:
+    return jnp.mean(se)
+  w = weight.astype(jnp.float32)
+  return jnp.sum(se * w) / jnp.maximum(jnp.sum(w), 1e-6)
+
+
+def eq2_term(models, params, cond, clean, cond_frame, direction: int, t, key, weight=None):
   """One term of Eq. 2, the one used in training: noise the target `clean` (x_{i+1} forward, x_i backward;
   a residual against cond_frame when the config says so) at timesteps t [B], drop conditions for
-  guidance, and return the mean squared error on the config's prediction target (eps / v / x0)."""
+  guidance, and return the (pixel-weighted: `weighted_mse`) mean squared error on the config's
+  prediction target (eps / v / x0)."""
   d = models.cfg.diffusion
   k_eps, k_drop = jax.random.split(key)
   x = targets.encode(clean, cond_frame, targets.is_residual(d))
@@ -50,7 +61,7 @@ def eq2_term(models, params, cond, clean, cond_frame, direction: int, t, key):
   x_t = sch.q_sample(models.schedule, x, t, eps)
   drop = guidance.sample_cond_drop(k_drop, x.shape[0], d.cond_dropout)
   out = eq2_output(models, params, cond, x_t.astype(cond.z_align.dtype), t, cond_frame, direction, drop)
-  return jnp.mean((out.astype(jnp.float32) - sch.target(models.schedule, x, t, eps, d.prediction)) ** 2)
+  return weighted_mse(out, sch.target(models.schedule, x, t, eps, d.prediction), weight)
 
 
 def eq2_predictions(models, params, x0, xi, xnext, prompt, t, xt_fwd, xt_bwd=None):

@@ -105,10 +105,12 @@ def step_prompt(batch: dict, subprompt: bool) -> Prompt:
 
 
 def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mask_weight: float = 0.0,
-                        subprompt: bool = False):
+                        subprompt: bool = False, change_weight: float = 0.0):
   """Eq. 2: forward E(noisy x_{i+1} | x_i, z_align^i, P, dir 0) and backward
   E(noisy x_i | x_{i+1}, z_align^i, P, dir 1), one z_align^i = S(x_0, x_i, P) for both. subprompt: P is
-  the step's sub-prompt (the SuSIE-with-sub-prompts baseline)."""
+  the step's sub-prompt (the SuSIE-with-sub-prompts baseline). change_weight: pixels of the step's change
+  mask weigh 1 + change_weight in both terms (they are a few percent of the image, and where the moved
+  object lands is all that E has to learn)."""
   if not (forward or backward):
     raise ValueError('diffusion loss needs the forward or the backward term')
   sched = models.schedule
@@ -119,12 +121,13 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
     b = batch['xi'].shape[0]
     t = jax.random.randint(k_t, (b,), 0, sched.num_steps)
     cond = models.condition(params, batch['x0'], batch['xi'], step_prompt(batch, subprompt))
+    w = 1.0 + change_weight * batch['change_mask'].astype(jnp.float32) if change_weight > 0 else None
     aux, loss = {}, jnp.zeros((), jnp.float32)
     if forward:
-      aux['loss_forward'] = losses.eq2_term(models, params, cond, batch['xnext'], batch['xi'], 0, t, k_f)
+      aux['loss_forward'] = losses.eq2_term(models, params, cond, batch['xnext'], batch['xi'], 0, t, k_f, w)
       loss = loss + aux['loss_forward']
     if backward:
-      aux['loss_backward'] = losses.eq2_term(models, params, cond, batch['xi'], batch['xnext'], 1, t, k_b)
+      aux['loss_backward'] = losses.eq2_term(models, params, cond, batch['xi'], batch['xnext'], 1, t, k_b, w)
       loss = loss + aux['loss_backward']
     if mask_weight > 0:
       mb, m = losses.mask_loss(models.mask_logits(params, cond.z_align).astype(jnp.float32),
@@ -161,7 +164,8 @@ def make_loss(stage: str, models, c):
     return make_align_loss(models, c.align.bce_weight, c.align.dice_weight)
   if stage == 'diffusion':
     return make_diffusion_loss(models, c.diffusion.forward, c.diffusion.backward, c.diffusion.mask_weight,
-                               subprompt=c.diffusion.variant == 'susie_subprompt')
+                               subprompt=c.diffusion.variant == 'susie_subprompt',
+                               change_weight=float(c.diffusion.get('change_weight', 0.0)))
   if stage == 'policy':
     return make_policy_loss(models, c.policy.head)
   raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")

@@ -70,6 +70,7 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
       residual=True,                # E denoises x_next - x_cond (diffusion/targets.py); needs frame_concat
       cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
       mask_weight=0.0,              # keep the stage-1 mask loss while S is fine-tuned
+      change_weight=0.0,            # changed pixels weigh 1 + this in Eq. 2's terms (0 = plain mean)
       ema_decay=0.99,
       grid_every=100,               # PNG grid of generated chains vs ground truth (0 = off)
       grid_episodes=2,
@@ -196,6 +197,8 @@ def validate(c, stage: str | None = None) -> None:
     bad('diffusion.mask_weight', s2.mask_weight, '0 while diffusion.freeze_align is True')
   if s2.mask_weight < 0:
     bad('diffusion.mask_weight', s2.mask_weight, '>= 0')
+  if not 0 <= s2.get('change_weight', 0.0) <= 1000:
+    bad('diffusion.change_weight', s2.change_weight, '[0, 1000] (0 = every pixel weighs the same)')
   for k, v in s2.cond_dropout.items():
     if k not in model_configs.CONDITIONS + ('all',) or not 0.0 <= v <= 1.0:
       bad(f'diffusion.cond_dropout.{k}', v, f'keys in {model_configs.CONDITIONS + ("all",)}, values in [0, 1]')
