@@ -95,19 +95,17 @@ class Planner(nn.Module):
     self.vision = vision.VisionEncoder(d, c.vision.patch, c.vision.depth, c.heads, nv, dt)
     self.image_pool = prompt_lib.ImagePool(d, dt)
     self.prompt = prompt_lib.PromptEncoder(c.vocab_size, d, c.prompt.depth, c.heads, c.prompt_len, dt)
-    grid = image_grid(c)
-    self.image_grid = (prompt_lib.ImageGrid(nv, vision.patch_grid(c.height, c.width, c.vision.patch), grid, d, dt)
-                       if grid else None)
+    patches = vision.patch_grid(c.height, c.width, c.vision.patch)
+    grid = prompt_image_grid(c)
+    self.image_grid = prompt_lib.ImageGrid(nv, patches, grid, d, dt) if grid else None
     self.align = alignment.TripleAlignment(c.align.fusion_depth, c.align.progress_depth,
                                            c.align.cross_depth, c.heads, dt)
-    self.mask_head = mask_head.MaskHead(nv, vision.patch_grid(c.height, c.width, c.vision.patch),
-                                        c.mask_head.hidden, dt)
+    self.mask_head = mask_head.MaskHead(nv, patches, c.mask_head.hidden, dt)
     u = c.unet
     # .get: configs saved before unet.spatial_align existed mean off.
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
                           u.frame_concat, u.stem, dt,
-                          align_grid=(vision.patch_grid(c.height, c.width, c.vision.patch)
-                                      if u.get('spatial_align', False) else ()))
+                          align_grid=patches if u.get('spatial_align', False) else ())
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -285,7 +283,7 @@ def to_uint8(images):
   return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
 
 
-def image_grid(cfg) -> tuple:
+def prompt_image_grid(cfg) -> tuple:
   """cfg.prompt.image_grid as a tuple; () (off) for configs saved before the key existed."""
   return tuple(int(g) for g in cfg.prompt.get('image_grid', ()))
 
@@ -310,7 +308,7 @@ def make_models(cfg) -> Models:
       nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
       a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
       spatial=spatial, heatmap_view=tuple(cfg.views).index('top') if spatial else 0,
-      image_grid=image_grid(cfg), patch_grid=vision.patch_grid(cfg.height, cfg.width, cfg.vision.patch))
+      image_grid=prompt_image_grid(cfg), patch_grid=vision.patch_grid(cfg.height, cfg.width, cfg.vision.patch))
   return Models(cfg=cfg, planner=Planner(cfg), policy=pol, abstract=abstract,
                 schedule=schedules.make_schedule(cfg.diffusion.schedule, cfg.diffusion.num_steps),
                 layout=policy.bin_layout(p, assets.WORKSPACE_X, assets.WORKSPACE_Y))

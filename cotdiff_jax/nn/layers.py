@@ -97,6 +97,22 @@ def zero_padding(x, mask):
   return jnp.where(mask[..., None], x, jnp.zeros((), x.dtype))
 
 
+def resize_grid(x, size):
+  """[N, h, w, C] -> [N, H, W, C]: nearest upsampling, or mean pooling, by integer factors."""
+  (h, w), (hh, ww) = x.shape[1:3], size
+  for axis, a, big in ((1, h, hh), (2, w, ww)):
+    if big >= a:
+      if big % a:
+        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
+      x = jnp.repeat(x, big // a, axis=axis)
+    else:
+      if a % big:
+        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
+      shape = x.shape[:axis] + (big, a // big) + x.shape[axis + 1:]
+      x = x.reshape(shape).mean(axis=axis + 1)
+  return x
+
+
 def to_unit_range(images):
   """u8 images in [0, 255] -> f32 [-1, 1]; float images are taken as already in [-1, 1]."""
   if jnp.issubdtype(images.dtype, jnp.integer):

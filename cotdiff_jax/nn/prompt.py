@@ -70,7 +70,7 @@ class ImageGrid(nn.Module):
     (h, w), (gh, gw) = self.patch_grid, self.grid
     b, _, d = tokens.shape
     chex.assert_shape(tokens, (b, self.num_views * h * w, d))
-    x = tokens.reshape(b, self.num_views, gh, h // gh, gw, w // gw, d).mean(axis=(3, 5))
+    x = layers.resize_grid(tokens.reshape(b * self.num_views, h, w, d), (gh, gw))
     x = x.reshape(b, self.num_views * gh * gw, d)
     return nn.Dense(self.width, dtype=self.dtype)(nn.LayerNorm(dtype=self.dtype)(x))
 

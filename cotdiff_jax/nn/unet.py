@@ -78,22 +78,6 @@ class AttnBlock(nn.Module):
     return tok.reshape(bv, h, w, c)
 
 
-def resize_grid(x, size):
-  """[N, h, w, C] -> [N, H, W, C]: nearest upsampling, or mean pooling, by integer factors."""
-  (h, w), (hh, ww) = x.shape[1:3], size
-  for axis, a, big in ((1, h, hh), (2, w, ww)):
-    if big >= a:
-      if big % a:
-        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
-      x = jnp.repeat(x, big // a, axis=axis)
-    else:
-      if a % big:
-        raise ValueError(f'cannot resize a grid of {a} to {big} along axis {axis}')
-      shape = x.shape[:axis] + (big, a // big) + x.shape[axis + 1:]
-      x = x.reshape(shape).mean(axis=axis + 1)
-  return x
-
-
 def space_to_depth(x, s: int):
   if s == 1:
     return x
@@ -165,7 +149,7 @@ class UNet(nn.Module):
         h = ResBlock(self.base * m, self.dtype, name=f'down_{lvl}_{r}')(h, temb)
         if grid is not None and r == 0:
           h = h + nn.Dense(h.shape[-1], dtype=self.dtype, kernel_init=nn.initializers.zeros,
-                           name=f'align_add_{lvl}')(resize_grid(grid, h.shape[1:3]))
+                           name=f'align_add_{lvl}')(layers.resize_grid(grid, h.shape[1:3]))
         if lvl in self.attn_levels:
           h = attn(h, f'down_attn_{lvl}_{r}')
       skips.append(h)
