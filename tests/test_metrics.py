@@ -97,3 +97,19 @@ def test_mean_std_and_success_summary():
   assert s['mean'] == pytest.approx(0.5) and s['std'] == pytest.approx(0.3)
   assert (s['wilson_low'], s['wilson_high']) == stats.wilson_interval(15, 30)
   assert s['episodes'] == 30 and s['seeds'] == 3
+
+
+def test_subgoal_error_separates_changed_and_still_pixels():
+  from experiments.diagnostics import subgoal_error as se
+  prev = np.full((2, 1, 8, 8, 3), 100, np.uint8)
+  true = prev.copy()
+  true[:, :, 2:4, 2:4] = 250                      # the step moved something onto 4 pixels
+  perfect, copy = se.errors(true, true, prev), se.errors(prev, true, prev)
+  assert perfect['mse'] == 0.0 and perfect['change_mse'] == 0.0
+  assert copy['mse'] == pytest.approx(copy['copy_mse']) and copy['still_mse'] == 0.0
+  assert perfect['changed_fraction'] == pytest.approx(4 / 64)
+  ghost = true.copy()
+  ghost[:, :, 6:8, 6:8] = 250                     # the right change plus an invented object
+  g = se.errors(ghost, true, prev)
+  assert g['change_mse'] == 0.0 and g['still_mse'] > 0.0 and g['mse'] > 0.0
+  assert se.parse_setting('10:1,2') == (10, (1.0, 2.0)) and se.parse_setting('0:') == (0, None)

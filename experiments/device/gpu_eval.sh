@@ -18,4 +18,5 @@ for m in $METHODS; do
     > .state/eval/eval_$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
   xla_quiet .state/eval/eval_$m.log | tail -16 | cut -c1-250
 done
-tar -cf $OUT/eval_bundle.tar .state/eval; echo "call took $(( $(date +%s) - T0 )) s"
+# unpack here with: cat eval_bundle.tar.part* | tar -xf -
+tar -cf - .state/eval | split -b 15M - $OUT/eval_bundle.tar.part; echo "call took $(( $(date +%s) - T0 )) s"

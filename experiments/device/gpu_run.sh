@@ -40,6 +40,10 @@ for s in policy diffusion abstract; do
       && echo "exported unfinished $s as runs/gpu_release/${s}_partial"
   fi
 done
-tar -cf $OUT/bundle.tar .state runs/gpu_release runs/gpu/*/logs runs/gpu/oracle_stats.json 2>/dev/null
+# A stage that finished makes its partial export stale; dropping it keeps the bundle small.
+for s in policy diffusion abstract; do [ -d runs/gpu_release/$s ] && rm -rf runs/gpu_release/${s}_partial; done
+# In 15 MiB parts: a file over 16 MiB does not come back at all (session 11 lost a 19.8 MB bundle).
+# Unpack here with: cat bundle.tar.part* | tar -xf -
+tar -cf - .state runs/gpu_release runs/gpu/*/logs runs/gpu/oracle_stats.json 2>/dev/null | split -b 15M - $OUT/bundle.tar.part
 bash experiments/device/pack_cache.sh 4; ls -la $OUT
 echo "call took $(( $(date +%s) - T0 )) s"

@@ -1,0 +1,101 @@
+"""Pixel error of teacher-forced subgoals against the true next keyframe, beside copying the current frame,
+for several sampler settings. Needs no metric nets, so it serves any resolution (the frozen metric nets
+exist only at 32x64).
+
+  python -m experiments.diagnostics.subgoal_error --config=experiments/configs/eval.py:gpu \
+      --ckpt_dir releases/gpu_h100 --task rearrange --episodes 16 --settings 10:1,2 --settings 10:1,1
+
+Per setting (DDIM steps : guidance weights) and task it prints, over the steps the oracle made:
+  mse        mean squared error in [-1, 1] units, generated against true x_{k+1};
+  copy_mse   the same for x_k itself (a planner that draws no change scores this);
+  change_mse the error on the pixels that the true step changed (|x_{k+1} - x_k| > 0.1 in any channel);
+  still_mse  the error on the pixels it left alone (what a planner that invents objects pays).
+A planner that helps F has mse below copy_mse, and change_mse well below copy's change error.
+"""
+from __future__ import annotations
+
+import json
+
+from absl import app, flags
+
+from cotdiff_jax import eval as evallib
+from experiments import cli
+
+_CONFIG = cli.define_config('eval')
+_TASK = flags.DEFINE_string('task', 'rearrange', "task, comma list, family or 'all'")
+_EPISODES = flags.DEFINE_integer('episodes', 16, 'eval episodes per task (one batch)')
+_SEED = flags.DEFINE_integer('seed', 0, 'evaluation seed (eval split)')
+_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with a diffusion stage')
+_SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2' (0 / empty = the model config's)")
+_JSON = flags.DEFINE_string('json', None, 'write the rows here')
+
+CHANGE_THRESHOLD = 0.1   # in [-1, 1] units: above render noise, below any object's contrast with the table
+
+
+def parse_setting(text: str) -> tuple[int, tuple | None]:
+  steps, _, weights = text.partition(':')
+  try:
+    w = tuple(float(x) for x in weights.split(',')) if weights.strip() else None
+    return int(steps or 0), w
+  except ValueError:
+    raise app.UsageError(f"--settings {text!r}: expected 'STEPS:W1,W2', e.g. '10:1,2'") from None
+
+
+def errors(gen_u8, true_u8, prev_u8) -> dict:
+  """The four errors of module doc over u8 [M, V, H, W, 3] arrays (the steps the oracle made)."""
+  import numpy as np
+  to = lambda a: np.asarray(a, np.float64) / 127.5 - 1.0
+  g, t, p = to(gen_u8), to(true_u8), to(prev_u8)
+  changed = np.broadcast_to((np.abs(t - p) > CHANGE_THRESHOLD).any(-1, keepdims=True), t.shape)
+  sq, sq_copy = (g - t) ** 2, (p - t) ** 2
+  mean_on = lambda a, m: float(a[m].mean()) if m.any() else float('nan')
+  return dict(mse=float(sq.mean()), copy_mse=float(sq_copy.mean()),
+              change_mse=mean_on(sq, changed), copy_change_mse=mean_on(sq_copy, changed),
+              still_mse=mean_on(sq, ~changed), changed_fraction=float(changed.mean()), n=int(g.shape[0]))
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
+  c.tasks = evallib.parse_tasks(_TASK.value)
+  from experiments.configs import eval as eval_configs
+  eval_configs.validate(c)
+  settings_list = [parse_setting(s) for s in _SETTINGS.value]
+  import jax
+  import numpy as np
+  from cotdiff_jax.eval import chains as chainlib
+  from envs import rollout
+  models, params, prov = evallib.load_everything(c, ('planner',))
+  if prov['planner']['source'] == 'fresh':
+    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
+  chains = {}
+  for task in c.tasks:
+    run = rollout.make_rollout_fn(eval_configs.make_eval_env(c, task, c.level))
+    chains[task] = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
+  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(_SEED.value), i))(np.arange(c.episodes))
+  rows = []
+  for steps, weights in settings_list:
+    settings = evallib.settings_from_config(c, steps=steps, weights=weights)
+    resolved = settings.resolve(models.cfg)
+    generate = chainlib.make_generator(models, settings)
+    for task, chain in chains.items():
+      gen = generate(params['planner'], chain, keys, 'teacher_forced')
+      valid = np.asarray(chain['frame_valid'])[:, 1:].astype(bool)
+      frames = np.asarray(chain['frames'])
+      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights),
+                 **errors(gen[valid], frames[:, 1:][valid], frames[:, :-1][valid]))
+      rows.append(row)
+      print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']}: mse {row['mse']:.4f} "
+            f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
+            f"{row['copy_change_mse']:.4f}), still pixels {row['still_mse']:.4f}, "
+            f"{row['changed_fraction']:.1%} changed, n {row['n']}", flush=True)
+  if _JSON.value:
+    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
+                                 'device': cli.device_description(), 'eval_seed': _SEED.value,
+                                 'episodes_per_task': c.episodes, 'model': prov['planner'], 'rows': rows})
+    print(f'wrote {_JSON.value}')
+
+
+if __name__ == '__main__':
+  app.run(main)
