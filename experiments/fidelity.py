@@ -74,7 +74,7 @@ def main(argv):
     for start in range(0, c.episodes, c.batch):
       n = min(c.batch, c.episodes - start)
       chain = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, start, n)))
-      keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(_SEED.value), i))(np.arange(start, start + n))
+      keys = chainlib.sampler_keys(_SEED.value, start, n)
       for mode in chainlib.MODES:
         g, t = chainlib.pairs(generate(params['planner'], chain, keys, mode), chain)
         pools.setdefault((fam, mode), ([], []))

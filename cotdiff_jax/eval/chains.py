@@ -51,6 +51,12 @@ def make_generator(models, settings: planner_lib.PlannerSettings | None = None, 
   return generate
 
 
+def sampler_keys(seed: int, start: int, n: int):
+  """Sampler keys [n] of eval episodes start..start+n-1: fold_in(key(seed), episode index), so every
+  tool that generates chains draws the same noise for the same episode."""
+  return jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(np.arange(start, start + n))
+
+
 def pairs(generated: np.ndarray, chain: dict) -> tuple[np.ndarray, np.ndarray]:
   """(generated, true) keyframes of the steps the oracle made: u8 [M, V, H, W, 3] each."""
   valid = np.asarray(chain['frame_valid'])[:, 1:].astype(bool)

@@ -73,18 +73,16 @@ def main(argv):
   for task in c.tasks:
     run = rollout.make_rollout_fn(eval_configs.make_eval_env(c, task, c.level))
     chains[task] = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
-  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(_SEED.value), i))(np.arange(c.episodes))
+  keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
   rows = []
   for steps, weights in settings_list:
     settings = evallib.settings_from_config(c, steps=steps, weights=weights)
     resolved = settings.resolve(models.cfg)
     generate = chainlib.make_generator(models, settings)
     for task, chain in chains.items():
-      gen = generate(params['planner'], chain, keys, 'teacher_forced')
-      valid = np.asarray(chain['frame_valid'])[:, 1:].astype(bool)
-      frames = np.asarray(chain['frames'])
-      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights),
-                 **errors(gen[valid], frames[:, 1:][valid], frames[:, :-1][valid]))
+      gen, true = chainlib.pairs(generate(params['planner'], chain, keys, 'teacher_forced'), chain)
+      prev, _ = chainlib.pairs(np.asarray(chain['frames'])[:, :-1], chain)   # x_k of the same steps
+      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights), **errors(gen, true, prev))
       rows.append(row)
       print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']}: mse {row['mse']:.4f} "
             f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
