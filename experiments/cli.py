@@ -70,6 +70,14 @@ def write_json(path: str, obj) -> None:
     json.dump(obj, f, indent=1, sort_keys=True)
 
 
+def write_json_atomic(path: str, obj) -> None:
+  """write_json through a temporary file and a rename: a run killed mid-write (a device call's timeout)
+  leaves the previous file whole."""
+  tmp = path + '.tmp'
+  write_json(tmp, obj)
+  os.replace(tmp, path)
+
+
 def stage_command(stage: str):
   """The main() of a training-stage command (flags: --config, --config.x=y, --resume)."""
   config = define_config('train')

@@ -13,6 +13,7 @@ and flagged 'fresh' in the output). Runs on CPU by default and on a GPU when JAX
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -36,6 +37,36 @@ _RECORDS = flags.DEFINE_string('records', None, 'write per-episode records (npz 
 _SWEEP = flags.DEFINE_string('sweep', None, "e.g. 'steps=5,10,20;weights=1:1,1:2' (cost and success)")
 _METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (position probe for reach error)')
 _NO_PROGRESS = flags.DEFINE_bool('no_progress', False, 'no progress bar')
+_RESUME = flags.DEFINE_bool('resume', False, 'continue from <json>.partial: (task, seed) pairs done there are not '
+                            'run again (an interrupted run, e.g. a device call that timed out)')
+
+
+def partial_path(json_path: str) -> str:
+  return json_path + '.partial'
+
+
+def _run_key(base: dict, planner: dict) -> dict:
+  """What a partial file must share with this run to be resumed: same episodes from the same models."""
+  # A release is known by its checksum wherever it lies (a device copies it); a checkpoint by its path.
+  models = {w: {k: m.get(k) for k in (('release_sha256',) if m.get('release_sha256') else ('source',)) + ('step', 'params')}
+            for w, m in base['models'].items()}
+  return {'method': base['method'], 'level': base['level'], 'preset': base['preset'],
+          'episodes_per_task_seed': base['episodes_per_task_seed'], 'batch': base['batch'], 'views': base['views'],
+          'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner}
+
+
+def load_partial(path: str, key: dict) -> dict:
+  """{pair_key: pair} of a partial file written by a run with the same key, or a ValueError naming
+  what differs (resuming other settings would mix two experiments in one table)."""
+  with open(path) as f:
+    got = json.load(f)
+  want = json.loads(json.dumps(key, default=float))
+  differs = sorted(k for k in set(want) | set(got['key']) if want.get(k) != got['key'].get(k))
+  if differs:
+    raise ValueError(f'--resume: {path} was written with other settings ({", ".join(differs)}: '
+                     f'{[got["key"].get(k) for k in differs]} there, {[want.get(k) for k in differs]} now); '
+                     'delete it or run without --resume')
+  return got['pairs']
 
 
 def main(argv):
@@ -73,6 +104,8 @@ def main(argv):
                                else 'n/a' if c.method == 'abstract' else
                                'n/a: pass --metric_nets (experiments.train_metric_nets output) for the probe')}
   if _SWEEP.value:
+    if _RESUME.value:
+      raise ValueError('--resume applies to a plain evaluation, not to --sweep')
     rows = []
     for steps, weights in evallib.parse_sweep(_SWEEP.value):
       s = evallib.settings_from_config(c, steps, weights)
@@ -89,15 +122,33 @@ def main(argv):
     out = dict(base, sweep=rows)
   else:
     s = evallib.settings_from_config(c)
+    planner = evallib.settings_dict(s.resolve(models.cfg))
+    done, on_pair = {}, None
+    if _JSON.value:
+      part = partial_path(_JSON.value)
+      key = _run_key(base, planner)
+      if _RESUME.value and os.path.exists(part):
+        done = load_partial(part, key)
+        print(f'--resume: {len(done)} (task, seed) pairs already done in {part}', flush=True)
+      elif os.path.exists(part):
+        print(f'note: starting afresh over {part} (pass --resume to continue it)', flush=True)
+
+      def on_pair(k, pair):
+        done[k] = pair
+        cli.write_json_atomic(part, json.loads(json.dumps({'key': key, 'pairs': done}, default=float)))
+    elif _RESUME.value:
+      raise ValueError('--resume needs --json (the partial results live in <json>.partial)')
     r = evallib.evaluate(c, models, params, c.tasks, s, records_dir=_RECORDS.value or c.records_dir,
-                 progress=not _NO_PROGRESS.value)
-    out = dict(base, planner=evallib.settings_dict(s.resolve(models.cfg)), **r)
+                 progress=not _NO_PROGRESS.value, done=done, on_pair=on_pair)
+    out = dict(base, planner=planner, **r)
     print(tables.markdown({c.method: r['summary']}))
     print(f"failures: {r['failures']}")
     print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "
           f"{r['episodes_per_second']} episodes/s on {base['device']}")
   if _JSON.value:
-    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
+    cli.write_json_atomic(_JSON.value, json.loads(json.dumps(out, default=float)))
+    if os.path.exists(partial_path(_JSON.value)):
+      os.remove(partial_path(_JSON.value))
     print(f'wrote {_JSON.value}')
 
 

@@ -69,6 +69,55 @@ def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
   assert sum(doc['failures'].values()) == int((~a['success']).sum())
 
 
+def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):
+  from cotdiff_jax import eval as evallib
+  from experiments import evaluate as evaluate_cmd
+  env, models, params, loop = setup
+  real, timing = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False)
+  ran = []
+
+  def fake_run(loop_, params_, task, level, seed, episodes, batch, record_images=False, progress=True):
+    # Real record arrays, with an outcome that depends on (task, seed) so that pairs cannot be mixed up.
+    ran.append((task, seed))
+    a = dict(real)
+    a['success'] = np.array([(len(task) + seed + i) % 3 == 0 for i in range(episodes)])
+    a['failure'] = np.where(a['success'], 0, 1 + (seed % 2)).astype(real['failure'].dtype)
+    return a, timing
+
+  monkeypatch.setattr(rollouts, 'run_episodes', fake_run)
+  monkeypatch.setattr(evallib, '_env', lambda c, task: env)
+  monkeypatch.setattr(planner_lib, 'make_closed_loop', lambda *a, **k: loop)
+  c = eval_configs.get_config('tiny')
+  c.method, c.episodes, c.batch, c.seeds = 'oracle_subgoal', 2, 2, (0, 1, 2)
+  tasks = ('rearrange', 'same_shape')
+  whole = evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False)
+  assert len(ran) == 6
+
+  part = str(tmp_path / 'eval.json.partial')
+  key = {'method': 'oracle_subgoal', 'episodes_per_task_seed': 2}
+  saved = {}
+
+  def stop_after_four(k, pair):
+    saved[k] = pair
+    from experiments import cli
+    cli.write_json_atomic(part, json.loads(json.dumps({'key': key, 'pairs': saved}, default=float)))
+    if len(saved) == 4:
+      raise KeyboardInterrupt   # a device call's timeout, mid-run
+
+  ran.clear()
+  with pytest.raises(KeyboardInterrupt):
+    evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False,
+                     on_pair=stop_after_four)
+  done = evaluate_cmd.load_partial(part, key)
+  assert sorted(done) == ['rearrange/s0', 'rearrange/s1', 'rearrange/s2', 'same_shape/s0']
+  ran.clear()
+  resumed = evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False, done=done)
+  assert ran == [('same_shape', 1), ('same_shape', 2)], 'only the pairs not done run again'
+  assert json.dumps(resumed, default=float, sort_keys=True) == json.dumps(whole, default=float, sort_keys=True)
+  with pytest.raises(ValueError, match='episodes_per_task_seed'):
+    evaluate_cmd.load_partial(part, dict(key, episodes_per_task_seed=100))
+
+
 def test_records_refuse_object_arrays(tmp_path):
   with pytest.raises(TypeError):
     records.save_records(str(tmp_path), 'x', {'bad': np.array([{}, 1], dtype=object)}, {})

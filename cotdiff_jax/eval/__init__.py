@@ -165,40 +165,66 @@ def _env(c, task: str):
   return _ENVS[key]
 
 
-def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress: bool = True) -> dict:
-  """Every (task, seed): closed-loop episodes -> outcomes, timing, failure tallies; then the summary."""
+def pair_key(task: str, seed) -> str:
+  return f'{task}/s{int(seed)}'
+
+
+def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress: bool = True,
+             done: dict | None = None, on_pair=None) -> dict:
+  """Every (task, seed): closed-loop episodes -> outcomes, timing, failure tallies; then the summary.
+
+  done: {pair_key: pair} of (task, seed) pairs already evaluated (a resumed run): they are not run again.
+  Each pair's episodes depend only on (task, level, seed), so a resumed run ends with the same numbers as
+  an uninterrupted one. on_pair(key, pair) is called after each new pair (experiments.evaluate saves
+  its partial file there)."""
   from cotdiff_jax import planner as planner_lib
   from cotdiff_jax.eval import records, rollouts, tables
-  from experiments.configs import eval as eval_configs
   c.model = models.cfg
   probe = None
   if c.metric_nets and c.method in planner_lib.GENERATIVE:
     from cotdiff_jax.metrics import validate as metric_validate
     probe = metric_validate.load_metric_nets(c.metric_nets)   # checksummed and validated, or raises
-  outcomes, timing, failures = [], {}, {}
+  done = dict(done or {})
   for task in tasks:
+    todo = [s for s in c.seeds if pair_key(task, s) not in done]
+    if not todo:
+      continue
     env = _env(c, task)
     loop = planner_lib.make_closed_loop(env, models, c.method, settings)
-    for seed in c.seeds:
+    for seed in todo:
       arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
                                          record_images=bool(records_dir and c.record_images) or (
                                              probe is not None),
                                          progress=progress)
       if probe is not None and c.method in planner_lib.GENERATIVE:
         arrays['reach_error'] = rollouts.probe_reach_error(arrays, probe['decode_fn'])
-      outcomes.append(tables.outcome_of(arrays, task, seed))
-      timing[f'{task}/s{seed}'] = rollouts.timing_summary(tm)
-      for k, v in records.tally_failures(arrays['failure'], arrays['success']).items():
-        failures[k] = failures.get(k, 0) + v
+      pair = {'outcome': tables.outcome_of(arrays, task, seed), 'timing': rollouts.timing_summary(tm),
+              'failures': records.tally_failures(arrays['failure'], arrays['success'])}
       if records_dir:
         records.save_records(records_dir, records.record_name(c.method, task, c.level, seed), arrays, {
             'method': c.method, 'task': task, 'level': c.level, 'split': rollouts.SPLIT, 'seed': int(seed),
             'episodes': c.episodes, 'views': list(models.cfg.views), 'env_config_hash': env.cfg._key,
             'planner': settings_dict(loop.settings.resolve(models.cfg))})
+      done[pair_key(task, seed)] = pair
+      if on_pair is not None:
+        on_pair(pair_key(task, seed), pair)
+  return combine_pairs(done, tasks, c.seeds)
+
+
+def combine_pairs(done: dict, tasks, seeds) -> dict:
+  """The result of evaluate() from its per-(task, seed) pairs, in task-then-seed order."""
+  from cotdiff_jax.eval import tables
+  keys = [pair_key(t, s) for t in tasks for s in seeds]
+  outcomes = [done[k]['outcome'] for k in keys]
+  timing = {k: done[k]['timing'] for k in keys}
+  failures = {}
+  for k in keys:
+    for name, v in done[k]['failures'].items():
+      failures[name] = failures.get(name, 0) + v
   summary = tables.summarize(outcomes)
   eps = [t['episodes_per_second'] for t in timing.values() if np.isfinite(t['episodes_per_second'])]
   lat = [t['plan_step_seconds_mean'] for t in timing.values() if np.isfinite(t['plan_step_seconds_mean'])]
-  return {'summary': summary, 'outcomes': outcomes, 'timing': timing, 'failures': failures,
+  return {'summary': summary, 'outcomes': outcomes, 'timing': timing, 'failures': dict(sorted(failures.items())),
           'episodes_per_second': float(np.mean(eps)) if eps else None,
           'plan_step_seconds': float(np.mean(lat)) if lat else None}
 

@@ -1,4 +1,6 @@
-# One device call: closed-loop L1 evaluation of the released models, methods in priority order.
+# One device call: closed-loop L1 evaluation of the released models, methods in priority order. A method
+# cut off by the call's end keeps its finished (task, seed) pairs in .state/eval/eval_<m>.json.partial;
+# the next call on the same warm machine (or one carrying that file back) resumes from them.
 # usage: bash experiments/device/gpu_eval.sh SECONDS EPISODES "method1 method2 ..."
 T0=$(date +%s); CALL=${1:-540}; EP=${2:-100}; METHODS=${3:-"oracle_subgoal cotdiff abstract"}
 source experiments/device/setup.sh
@@ -14,7 +16,7 @@ left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
   timeout $L python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu_release \
-    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --no_progress $CKPT \
+    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --resume --no_progress $CKPT \
     > .state/eval/eval_$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
   xla_quiet .state/eval/eval_$m.log | tail -16 | cut -c1-250
 done
