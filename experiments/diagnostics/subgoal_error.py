@@ -8,8 +8,9 @@ exist only at 32x64).
 Per setting (DDIM steps : guidance weights) and task it prints, over the steps the oracle made:
   mse        mean squared error in [-1, 1] units, generated against true x_{k+1};
   copy_mse   the same for x_k itself (a planner that draws no change scores this);
-  change_mse the error on the pixels that the true step changed (|x_{k+1} - x_k| > 0.1 in any channel);
-  still_mse  the error on the pixels it left alone (what a planner that invents objects pays).
+  change_mse the error on the pixels that the true step changed: the rollout's change_mask, the pixels
+             showing a moved object in x_k or x_{k+1}, from object ids (the mask stage 1 learns);
+  still_mse  the error on all other pixels (what a planner that invents objects pays).
 A planner that helps F has mse below copy_mse, and change_mse well below copy's change error.
 """
 from __future__ import annotations
@@ -29,9 +30,6 @@ _CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir w
 _SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2' (0 / empty = the model config's)")
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
-CHANGE_THRESHOLD = 0.1   # in [-1, 1] units: above render noise, below any object's contrast with the table
-
-
 def parse_setting(text: str) -> tuple[int, tuple | None]:
   steps, _, weights = text.partition(':')
   try:
@@ -41,12 +39,15 @@ def parse_setting(text: str) -> tuple[int, tuple | None]:
     raise app.UsageError(f"--settings {text!r}: expected 'STEPS:W1,W2', e.g. '10:1,2'") from None
 
 
-def errors(gen_u8, true_u8, prev_u8) -> dict:
-  """The four errors of module doc over u8 [M, V, H, W, 3] arrays (the steps the oracle made)."""
+def errors(gen_u8, true_u8, prev_u8, change_mask) -> dict:
+  """The four errors of module doc over u8 [M, V, H, W, 3] frames and the bool [M, V, H, W] change mask
+  of the same steps (the steps the oracle made)."""
   import numpy as np
   to = lambda a: np.asarray(a, np.float64) / 127.5 - 1.0
   g, t, p = to(gen_u8), to(true_u8), to(prev_u8)
-  changed = np.broadcast_to((np.abs(t - p) > CHANGE_THRESHOLD).any(-1, keepdims=True), t.shape)
+  if np.shape(change_mask) != t.shape[:-1]:
+    raise ValueError(f'change_mask {np.shape(change_mask)} must be the frames\' shape without channels {t.shape[:-1]}')
+  changed = np.broadcast_to(np.asarray(change_mask, bool)[..., None], t.shape)
   sq, sq_copy = (g - t) ** 2, (p - t) ** 2
   mean_on = lambda a, m: float(a[m].mean()) if m.any() else float('nan')
   return dict(mse=float(sq.mean()), copy_mse=float(sq_copy.mean()),
@@ -82,7 +83,9 @@ def main(argv):
     for task, chain in chains.items():
       gen, true = chainlib.pairs(generate(params['planner'], chain, keys, 'teacher_forced'), chain)
       prev, _ = chainlib.pairs(np.asarray(chain['frames'])[:, :-1], chain)   # x_k of the same steps
-      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights), **errors(gen, true, prev))
+      mask, _ = chainlib.pairs(np.asarray(chain['change_mask']), chain)
+      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights),
+                 **errors(gen, true, prev, mask))
       rows.append(row)
       print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']}: mse {row['mse']:.4f} "
             f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
