@@ -1,24 +1,29 @@
 # One device call: closed-loop L1 evaluation of the released models, methods in priority order. A method
 # cut off by the call's end keeps its finished (task, seed) pairs in .state/eval/eval_<m>.json.partial;
 # the next call on the same warm machine (or one carrying that file back) resumes from them.
-# usage: bash experiments/device/gpu_eval.sh SECONDS EPISODES "method1 method2 ..."
+# usage: [REL=runs/gpu_release TAG=] bash experiments/device/gpu_eval.sh SECONDS EPISODES "method1 method2 ..."
+#   REL: the folder of releases to evaluate; TAG: a prefix of the JSON names (another planner's rows).
 T0=$(date +%s); CALL=${1:-540}; EP=${2:-100}; METHODS=${3:-"oracle_subgoal cotdiff abstract"}
 source experiments/device/setup.sh
+REL=${REL:-runs/gpu_release}; TAG=${TAG:-}
 mkdir -p .state/eval
 # A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the
 # step), named through the eval config's ckpt paths so that the release dir itself stays as train_all wrote it.
-CKPT=""
-for pair in diffusion:planner abstract:abstract policy:policy; do   # <stage>:<eval ckpt key>
-  s=${pair%%:*}; r=runs/gpu_release/${s}_partial
-  [ ! -d runs/gpu_release/$s ] && [ -d $r ] && CKPT="$CKPT --config.ckpt.${pair#*:}=$r"
-done
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
-  timeout $L python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir runs/gpu_release \
-    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$m.json --resume --no_progress $CKPT \
-    > .state/eval/eval_$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
-  xla_quiet .state/eval/eval_$m.log | tail -16 | cut -c1-250
+  # A stage that training could only bring back unfinished is evaluated as it is (its manifest says the
+  # step), named through the eval config's ckpt paths so that the release dir stays as train_all wrote it.
+  P=diffusion; case $m in susie*) P=$m;; esac
+  CKPT=""
+  for pair in $P:planner abstract:abstract policy:policy; do   # <stage>:<eval ckpt key>
+    s=${pair%%:*}; r=$REL/${s}_partial
+    [ ! -d $REL/$s ] && [ -d $r ] && CKPT="$CKPT --config.ckpt.${pair#*:}=$r"
+  done
+  timeout $L python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir $REL \
+    --task all --episodes $EP --seeds 0,1,2 --batch $EP --method $m --json .state/eval/eval_$TAG$m.json --resume --no_progress $CKPT \
+    > .state/eval/eval_$TAG$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
+  xla_quiet .state/eval/eval_$TAG$m.log | tail -16 | cut -c1-250
 done
 # unpack here with: cat eval_bundle.tar.part* | tar -xf -
-tar -cf - .state/eval | split -b 15M - $OUT/eval_bundle.tar.part; echo "call took $(( $(date +%s) - T0 )) s"
+tar -cf - .state/eval | split -b 15M - $OUT/eval_bundle${TAG}.tar.part; echo "call took $(( $(date +%s) - T0 )) s"
