@@ -194,6 +194,39 @@ def test_release_dir_loads_like_its_checkpoint(tmp_path):
     assert m_rel[k] == m_ck[k], k
 
 
+def test_init_from_a_release_continues_its_weights_and_counts_its_steps(tmp_path):
+  from cotdiff_jax import eval as evallib
+  first = loop.run_stage(tiny(tmp_path / 'a'), 'policy', progress=False)
+  release.export(first.ckpt_dir, str(tmp_path / 'rel'), dtype='float32')
+  c = tiny(tmp_path / 'b')
+  c.init_from = str(tmp_path / 'rel')
+  c.data.seed = 1
+  model_cfg = T.resolve(c)
+  models = models_lib.make_models(model_cfg)
+  meta = loop.stage_meta(c, 'policy', model_cfg, c.per_device_batch)
+  params, _, notes = loop.init_stage_params(c, 'policy', models, model_cfg, meta)
+  for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(first.state.ema_params)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert notes['steps_before'] == 4 and notes['init_from_step'] == 4
+  second = loop.run_stage(c, 'policy', progress=False)
+  assert second.step == 4
+  release.export(second.ckpt_dir, str(tmp_path / 'rel2'), dtype='float32')
+  _, meta2 = evallib.load_weights(str(tmp_path / 'rel2'))
+  prov = evallib._provenance({}, str(tmp_path / 'rel2'), meta2)
+  assert prov['steps_before'] == 4 and prov['total_steps'] == 8
+  assert prov['examples_seen'] == 8 * c.per_device_batch
+  # Weights of another model are refused, naming the field.
+  d = tiny(tmp_path / 'd')
+  d.init_from = str(tmp_path / 'rel')
+  d.model.policy.hidden = 32
+  with pytest.raises(ValueError, match='model_config.policy.hidden'):
+    loop.run_stage(d, 'policy', progress=False)
+  bad = tiny(tmp_path / 'e')
+  bad.init_from = str(tmp_path / 'nowhere')
+  with pytest.raises(ValueError, match='init_from'):
+    T.validate(bad)
+
+
 def test_susie_variants_drop_alignment_and_use_subprompts():
   c = tiny()
   c.diffusion.variant = 'susie'

@@ -73,12 +73,41 @@ def resolve_stage1_dir(c) -> str | None:
   return p
 
 
+# What the weights that start a continued run (train config init_from) must share with it.
+INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config_hash', 'policy_head', 'train_config.diffusion.variant')
+
+
+def load_init_from(c, params, meta: dict):
+  """(params, notes): the stage's tree replaced by the EMA weights of c.init_from, cast to the dtypes of
+  the fresh tree (a bf16 release continues in fp32)."""
+  from cotdiff_jax import eval as evallib
+  loaded, old = evallib.load_weights(c.init_from, 'ema')
+  want = dict(meta)
+  if old.get('train_config') is None:
+    want = {k: v for k, v in want.items() if k != 'train_config'}
+  checkpoint.check_compatible(old, want, INIT_FROM_FIELDS)
+  if jax.tree.structure(loaded) != jax.tree.structure(params):
+    raise ValueError(f'init_from={c.init_from!r}: its parameter tree differs from this stage\'s')
+  params = jax.tree.map(lambda fresh, w: jnp.asarray(w, fresh.dtype).reshape(fresh.shape), params, loaded)
+  before = int(old.get('steps_before') or 0) + int(old.get('step') or 0)
+  notes = dict(init_from=os.path.abspath(c.init_from), init_from_step=old.get('step'),
+               init_from_sha256=old.get('release_sha256'), steps_before=before)
+  for k in ('stage1_ckpt', 'stage1_step'):
+    if old.get(k) is not None:
+      notes[k] = old[k]
+  return params, notes
+
+
 def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
   """(params, trainable mask, notes) of a fresh run."""
   params = stages.init_params(models, jax.random.key(c.seed), stage, c.policy.head)
   notes = {}
   freeze = False
-  if stage == 'diffusion' and c.diffusion.variant != 'cotdiff':
+  if c.get('init_from'):
+    params, notes = load_init_from(c, params, meta)
+    freeze = stage == 'diffusion' and c.diffusion.variant == 'cotdiff' and bool(c.diffusion.freeze_align)
+    print(f'[{stage}] init_from {c.init_from}: {notes["steps_before"]} steps before this run', flush=True)
+  elif stage == 'diffusion' and c.diffusion.variant != 'cotdiff':
     print(f'[diffusion] variant {c.diffusion.variant}: no alignment module (z_align always dropped), '
           'no stage-1 checkpoint', flush=True)
   elif stage == 'diffusion':
@@ -128,7 +157,7 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
   if has_ckpt:
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
-    for k in ('stage1_ckpt', 'stage1_step'):
+    for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:

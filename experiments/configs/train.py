@@ -35,6 +35,10 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.preset = preset
   c.workdir = os.path.join('runs', preset)
   c.seed = 0
+  # A checkpoint or release dir of the same stage (and model, env, variant) whose EMA weights start this
+  # run: continued training with a fresh optimizer and schedule. Its steps are recorded as steps_before.
+  # Give the run another data.seed, or it replays the episodes the weights were trained on.
+  c.init_from = ''
   c.model = model_configs.model_config(preset)
   c.env = envcfg.env_config('rearrange', 'L1')
   c.env.height, c.env.width = c.model.height, c.model.width
@@ -177,6 +181,8 @@ def validate(c, stage: str | None = None) -> None:
   if not isinstance(c.per_device_batch, int) or not 1 <= c.per_device_batch <= 4096:
     bad('per_device_batch', c.per_device_batch, 'an integer in [1, 4096]')
   optim.validate_optim_config(c.optim)
+  if c.init_from and not os.path.isdir(c.init_from):
+    bad('init_from', c.init_from, "'' or an existing checkpoint / release directory")
   if c.ckpt.keep < 1:
     bad('ckpt.keep', c.ckpt.keep, '>= 1')
   if c.ckpt.every < 1:
