@@ -42,6 +42,12 @@ def apply_plain_flags(cfg, values: dict):
 
 
 def git_commit() -> str:
+  """The commit of the code this process runs, read when this module was imported (at the start of every
+  command): a long run that writes its JSON after a later commit must not name that one."""
+  return _COMMIT_AT_START
+
+
+def _read_git_commit() -> str:
   try:
     here = os.path.dirname(os.path.abspath(__file__))
     out = subprocess.run(['git', '-C', here, 'rev-parse', '--short', 'HEAD'], capture_output=True,
@@ -51,6 +57,9 @@ def git_commit() -> str:
     return (out.stdout.strip() or 'unknown') + ('-dirty' if dirty else '')
   except (OSError, subprocess.SubprocessError):
     return 'unknown'
+
+
+_COMMIT_AT_START = _read_git_commit()
 
 
 def command_line() -> str:
