@@ -20,6 +20,7 @@ import time
 from absl import app, flags
 
 from cotdiff_jax import eval as evallib
+from cotdiff_jax.eval import partial
 from experiments import cli
 
 _CONFIG = cli.define_config('eval')
@@ -39,34 +40,6 @@ _METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir 
 _NO_PROGRESS = flags.DEFINE_bool('no_progress', False, 'no progress bar')
 _RESUME = flags.DEFINE_bool('resume', False, 'continue from <json>.partial: (task, seed) pairs done there are not '
                             'run again (an interrupted run, e.g. a device call that timed out)')
-
-
-def partial_path(json_path: str) -> str:
-  return json_path + '.partial'
-
-
-def _run_key(base: dict, planner: dict) -> dict:
-  """What a partial file must share with this run to be resumed: same episodes from the same models."""
-  # A release is known by its checksum wherever it lies (a device copies it); a checkpoint by its path.
-  models = {w: {k: m.get(k) for k in (('release_sha256',) if m.get('release_sha256') else ('source',)) + ('step', 'params')}
-            for w, m in base['models'].items()}
-  return {'method': base['method'], 'level': base['level'], 'preset': base['preset'],
-          'episodes_per_task_seed': base['episodes_per_task_seed'], 'batch': base['batch'], 'views': base['views'],
-          'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner}
-
-
-def load_partial(path: str, key: dict) -> dict:
-  """{pair_key: pair} of a partial file written by a run with the same key, or a ValueError naming
-  what differs (resuming other settings would mix two experiments in one table)."""
-  with open(path) as f:
-    got = json.load(f)
-  want = json.loads(json.dumps(key, default=float))
-  differs = sorted(k for k in set(want) | set(got['key']) if want.get(k) != got['key'].get(k))
-  if differs:
-    raise ValueError(f'--resume: {path} was written with other settings ({", ".join(differs)}: '
-                     f'{[got["key"].get(k) for k in differs]} there, {[want.get(k) for k in differs]} now); '
-                     'delete it or run without --resume')
-  return got['pairs']
 
 
 def main(argv):
@@ -125,17 +98,16 @@ def main(argv):
     planner = evallib.settings_dict(s.resolve(models.cfg))
     done, on_pair = {}, None
     if _JSON.value:
-      part = partial_path(_JSON.value)
-      key = _run_key(base, planner)
+      part, key = partial.partial_path(_JSON.value), partial.run_key(base, planner)
       if _RESUME.value and os.path.exists(part):
-        done = load_partial(part, key)
+        done = partial.load(part, key)
         print(f'--resume: {len(done)} (task, seed) pairs already done in {part}', flush=True)
       elif os.path.exists(part):
         print(f'note: starting afresh over {part} (pass --resume to continue it)', flush=True)
 
       def on_pair(k, pair):
         done[k] = pair
-        cli.write_json_atomic(part, json.loads(json.dumps({'key': key, 'pairs': done}, default=float)))
+        partial.save(part, key, done)
     elif _RESUME.value:
       raise ValueError('--resume needs --json (the partial results live in <json>.partial)')
     r = evallib.evaluate(c, models, params, c.tasks, s, records_dir=_RECORDS.value or c.records_dir,
@@ -147,8 +119,8 @@ def main(argv):
           f"{r['episodes_per_second']} episodes/s on {base['device']}")
   if _JSON.value:
     cli.write_json_atomic(_JSON.value, json.loads(json.dumps(out, default=float)))
-    if os.path.exists(partial_path(_JSON.value)):
-      os.remove(partial_path(_JSON.value))
+    if os.path.exists(partial.partial_path(_JSON.value)):
+      os.remove(partial.partial_path(_JSON.value))
     print(f'wrote {_JSON.value}')
 
 

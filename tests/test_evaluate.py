@@ -71,7 +71,7 @@ def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
 
 def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):
   from cotdiff_jax import eval as evallib
-  from experiments import evaluate as evaluate_cmd
+  from cotdiff_jax.eval import partial
   env, models, params, loop = setup
   real, timing = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False)
   ran = []
@@ -99,8 +99,7 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
 
   def stop_after_four(k, pair):
     saved[k] = pair
-    from experiments import cli
-    cli.write_json_atomic(part, json.loads(json.dumps({'key': key, 'pairs': saved}, default=float)))
+    partial.save(part, key, saved)
     if len(saved) == 4:
       raise KeyboardInterrupt   # a device call's timeout, mid-run
 
@@ -108,14 +107,14 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
   with pytest.raises(KeyboardInterrupt):
     evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False,
                      on_pair=stop_after_four)
-  done = evaluate_cmd.load_partial(part, key)
+  done = partial.load(part, key)
   assert sorted(done) == ['rearrange/s0', 'rearrange/s1', 'rearrange/s2', 'same_shape/s0']
   ran.clear()
   resumed = evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False, done=done)
   assert ran == [('same_shape', 1), ('same_shape', 2)], 'only the pairs not done run again'
   assert json.dumps(resumed, default=float, sort_keys=True) == json.dumps(whole, default=float, sort_keys=True)
   with pytest.raises(ValueError, match='episodes_per_task_seed'):
-    evaluate_cmd.load_partial(part, dict(key, episodes_per_task_seed=100))
+    partial.load(part, dict(key, episodes_per_task_seed=100))
 
 
 def test_records_refuse_object_arrays(tmp_path):
