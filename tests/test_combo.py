@@ -205,3 +205,21 @@ def test_registry():
       continue
     task = registry.get_task(name, 'L1')
     assert task.name == name and task.family == config.FAMILY_OF_TASK[name]
+
+
+def test_tasks_at_level_match_where_combo_exists_and_eval_refuses_others_up_front():
+  from envs.tabletop import config as envcfg
+  from experiments.configs import eval as eval_configs
+  buildable = []
+  for name in envcfg.TASKS:
+    try:
+      registry.get_task(name, 'L3-combo')
+      buildable.append(name)
+    except ValueError:
+      pass
+  assert tuple(buildable) == registry.tasks_at_level('L3-combo') and 0 < len(buildable) < len(envcfg.TASKS)
+  assert registry.tasks_at_level('L2') == tuple(envcfg.TASKS)
+  c = eval_configs.get_config('tiny')
+  c.level, c.tasks = 'L3-combo', ('rearrange', 'sweep_without_exceeding')
+  with pytest.raises(ValueError, match='tasks that exist at L3-combo'):
+    eval_configs.validate(c)

@@ -81,6 +81,11 @@ def validate(c) -> None:
   from envs.tabletop import assets
   if c.level not in assets.LEVELS:
     bad('level', c.level, assets.LEVELS)
+  from envs.tabletop.tasks import registry
+  at_level = registry.tasks_at_level(c.level)
+  if any(t not in at_level for t in c.tasks):
+    bad('tasks', tuple(c.tasks), f'tasks that exist at {c.level}: {at_level} '
+        f'(e.g. --task family:rearrange,reasoning)')
   if c.episodes < 1:
     bad('episodes', c.episodes, '>= 1')
   if not c.seeds:

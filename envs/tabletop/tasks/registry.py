@@ -46,6 +46,17 @@ def _lookup(module, name: str):
   return found() if isinstance(found, type) else found
 
 
+def tasks_at_level(level: str) -> tuple:
+  """The tasks that exist at `level`: all of them, except at L3-combo (pick-place families only)."""
+  if level != 'L3-combo':
+    return tuple(config.TASKS)
+  return tuple(t for t in config.TASKS if config.FAMILY_OF_TASK[t] in COMBO_FAMILIES)
+
+
+# combo.Combo's rule (pick-place primitives outside the constraints family), by family.
+COMBO_FAMILIES = ('rearrange', 'reasoning')
+
+
 def get_task(name: str, level: str = 'L1'):
   """The task object for `name` at `level` (wrapped in combo.Combo at level 'L3-combo')."""
   if name not in config.TASKS:
