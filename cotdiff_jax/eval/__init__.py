@@ -4,7 +4,8 @@
   result = evaluate(eval_cfg, models, params, tasks, settings_from_config(eval_cfg), records_dir)
 
 Modules: rollouts (batched closed-loop episodes -> record arrays), records (npz + json per-episode
-records), tables (success per task / family, Wilson intervals, markdown). docs/evaluation.md.
+records), tables (success per task / family, Wilson intervals, markdown), partial (the resumable
+run's partial file). docs/evaluation.md.
 """
 from __future__ import annotations
 
@@ -54,14 +55,9 @@ def _ckpt_dir(c, which: str) -> str:
 
 
 def load_weights(directory: str, which: str = 'ema'):
-  """(params as numpy, metadata) from a checkpoint dir or a release dir."""
-  from cotdiff_jax.train import checkpoint, release
-  if release.is_release(directory):
-    params, manifest = release.load_release(directory)
-    if manifest.get('which') != which:
-      print(f'note: release {directory} holds {manifest.get("which")!r} weights (asked for {which!r})')
-    return params, release.meta_of_manifest(manifest)
-  return checkpoint.load_params(directory, which)
+  """(params as numpy, metadata) from a checkpoint dir or a release dir (train.release.load_weights)."""
+  from cotdiff_jax.train import release
+  return release.load_weights(directory, which)
 
 
 def _count(tree) -> int:

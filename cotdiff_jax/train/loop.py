@@ -80,8 +80,8 @@ INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config_hash', 'policy_head', '
 def load_init_from(c, params, meta: dict):
   """(params, notes): the stage's tree replaced by the EMA weights of c.init_from, cast to the dtypes of
   the fresh tree (a bf16 release continues in fp32)."""
-  from cotdiff_jax import eval as evallib
-  loaded, old = evallib.load_weights(c.init_from, 'ema')
+  from cotdiff_jax.train import release
+  loaded, old = release.load_weights(c.init_from, 'ema')
   want = dict(meta)
   if old.get('train_config') is None:
     want = {k: v for k, v in want.items() if k != 'train_config'}

@@ -141,3 +141,13 @@ def load_release(out_dir: str, as_float32: bool = True):
           v = v.astype(np.float32)
       flat[k] = v
   return unflatten_params(flat), manifest
+
+
+def load_weights(directory: str, which: str = 'ema'):
+  """(params as numpy, metadata) from a checkpoint dir or a release dir (evaluation, init_from)."""
+  if is_release(directory):
+    params, manifest = load_release(directory)
+    if manifest.get('which') != which:
+      print(f'note: release {directory} holds {manifest.get("which")!r} weights (asked for {which!r})')
+    return params, meta_of_manifest(manifest)
+  return checkpoint.load_params(directory, which)
