@@ -100,22 +100,26 @@ def test_mean_std_and_success_summary():
 
 
 def test_subgoal_error_separates_changed_and_still_pixels():
-  from experiments.diagnostics import subgoal_error as se
+  from cotdiff_jax import eval as evallib
+  from cotdiff_jax.metrics import pixels
   prev = np.full((2, 1, 8, 8, 3), 100, np.uint8)
   prev[:, :, 0:2, 0:2] = 30                       # the object before its move (2 x 2 pixels)
   true = np.full_like(prev, 100)
   true[:, :, 2:4, 2:4] = 250                      # ... and after it
   mask = np.zeros(prev.shape[:-1], bool)
   mask[:, :, 0:2, 0:2] = mask[:, :, 2:4, 2:4] = True   # the rollout's change mask: both places
-  perfect, copy = se.errors(true, true, prev, mask), se.errors(prev, true, prev, mask)
+  err = pixels.subgoal_pixel_errors
+  perfect, copy = err(true, true, prev, mask), err(prev, true, prev, mask)
   assert perfect['mse'] == 0.0 and perfect['change_mse'] == 0.0
   assert copy['mse'] == pytest.approx(copy['copy_mse']) and copy['still_mse'] == 0.0
   assert copy['change_mse'] == pytest.approx(copy['copy_change_mse']) and copy['change_mse'] > 0.0
   assert perfect['changed_fraction'] == pytest.approx(8 / 64)
   ghost = true.copy()
   ghost[:, :, 6:8, 6:8] = 250                     # the right change plus an invented object
-  g = se.errors(ghost, true, prev, mask)
+  g = pixels.subgoal_pixel_errors(ghost, true, prev, mask)
   assert g['change_mse'] == 0.0 and g['still_mse'] > 0.0 and g['mse'] > 0.0
   with pytest.raises(ValueError, match='change_mask'):
-    se.errors(true, true, prev, mask[:, 0])
-  assert se.parse_setting('10:1,2') == (10, (1.0, 2.0)) and se.parse_setting('0:') == (0, None)
+    pixels.subgoal_pixel_errors(true, true, prev, mask[:, 0])
+  assert evallib.parse_sampler_setting('10:1,2') == (10, (1.0, 2.0)) and evallib.parse_sampler_setting('0:') == (0, None)
+  with pytest.raises(ValueError, match='STEPS:W1,W2'):
+    evallib.parse_sampler_setting('ten:1')

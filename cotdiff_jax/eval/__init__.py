@@ -231,6 +231,16 @@ def settings_dict(s):
   return {'steps': s.steps, 'eta': s.eta, 'weights': list(s.weights), 'levels': [list(l) for l in s.levels]}
 
 
+def parse_sampler_setting(text: str) -> tuple[int, tuple | None]:
+  """'STEPS:W1,W2' -> (steps, weights); '10:' or '0:' -> (10, None) / (0, None): the model config's."""
+  steps, _, weights = text.partition(':')
+  try:
+    w = tuple(float(x) for x in weights.split(',')) if weights.strip() else None
+    return int(steps or 0), w
+  except ValueError:
+    raise ValueError(f"{text!r}: expected 'STEPS:W1,W2', e.g. '10:1,2'") from None
+
+
 def parse_sweep(spec: str):
   """'steps=5,10;weights=1:1,1:2' -> list of (steps, weights) combinations."""
   axes = {'steps': [None], 'weights': [None]}

@@ -31,28 +31,10 @@ _SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2' (0 / em
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
 def parse_setting(text: str) -> tuple[int, tuple | None]:
-  steps, _, weights = text.partition(':')
   try:
-    w = tuple(float(x) for x in weights.split(',')) if weights.strip() else None
-    return int(steps or 0), w
-  except ValueError:
-    raise app.UsageError(f"--settings {text!r}: expected 'STEPS:W1,W2', e.g. '10:1,2'") from None
-
-
-def errors(gen_u8, true_u8, prev_u8, change_mask) -> dict:
-  """The four errors of module doc over u8 [M, V, H, W, 3] frames and the bool [M, V, H, W] change mask
-  of the same steps (the steps the oracle made)."""
-  import numpy as np
-  to = lambda a: np.asarray(a, np.float64) / 127.5 - 1.0
-  g, t, p = to(gen_u8), to(true_u8), to(prev_u8)
-  if np.shape(change_mask) != t.shape[:-1]:
-    raise ValueError(f'change_mask {np.shape(change_mask)} must be the frames\' shape without channels {t.shape[:-1]}')
-  changed = np.broadcast_to(np.asarray(change_mask, bool)[..., None], t.shape)
-  sq, sq_copy = (g - t) ** 2, (p - t) ** 2
-  mean_on = lambda a, m: float(a[m].mean()) if m.any() else float('nan')
-  return dict(mse=float(sq.mean()), copy_mse=float(sq_copy.mean()),
-              change_mse=mean_on(sq, changed), copy_change_mse=mean_on(sq_copy, changed),
-              still_mse=mean_on(sq, ~changed), changed_fraction=float(changed.mean()), n=int(g.shape[0]))
+    return evallib.parse_sampler_setting(text)
+  except ValueError as e:
+    raise app.UsageError(f'--settings: {e}') from None
 
 
 def main(argv):
@@ -66,6 +48,7 @@ def main(argv):
   import jax
   import numpy as np
   from cotdiff_jax.eval import chains as chainlib
+  from cotdiff_jax.metrics import pixels
   from envs import rollout
   models, params, prov = evallib.load_everything(c, ('planner',))
   if prov['planner']['source'] == 'fresh':
@@ -85,7 +68,7 @@ def main(argv):
       prev, _ = chainlib.pairs(np.asarray(chain['frames'])[:, :-1], chain)   # x_k of the same steps
       mask, _ = chainlib.pairs(np.asarray(chain['change_mask']), chain)
       row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights),
-                 **errors(gen, true, prev, mask))
+                 **pixels.subgoal_pixel_errors(gen, true, prev, mask))
       rows.append(row)
       print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']}: mse {row['mse']:.4f} "
             f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
