@@ -74,16 +74,12 @@ def device_description() -> str:
 
 
 def write_json(path: str, obj) -> None:
+  """Through a temporary file and a rename: a run killed mid-write (a device call's timeout) leaves the
+  previous file whole."""
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  with open(path, 'w') as f:
-    json.dump(obj, f, indent=1, sort_keys=True)
-
-
-def write_json_atomic(path: str, obj) -> None:
-  """write_json through a temporary file and a rename: a run killed mid-write (a device call's timeout)
-  leaves the previous file whole."""
   tmp = path + '.tmp'
-  write_json(tmp, obj)
+  with open(tmp, 'w') as f:
+    json.dump(obj, f, indent=1, sort_keys=True)
   os.replace(tmp, path)
 
 

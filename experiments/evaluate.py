@@ -54,6 +54,9 @@ def main(argv):
     c.seeds = tuple(int(s) for s in _SEEDS.value.split(','))
   from experiments.configs import eval as eval_configs
   eval_configs.validate(c)
+  if _RESUME.value and (_SWEEP.value or not _JSON.value):
+    raise app.UsageError('--resume continues a plain evaluation from <json>.partial: it needs --json and '
+                         'no --sweep')
   import jax
   from cotdiff_jax import planner as planner_lib
   needed = planner_lib.NEEDS[c.method]
@@ -77,8 +80,6 @@ def main(argv):
                                else 'n/a' if c.method == 'abstract' else
                                'n/a: pass --metric_nets (experiments.train_metric_nets output) for the probe')}
   if _SWEEP.value:
-    if _RESUME.value:
-      raise ValueError('--resume applies to a plain evaluation, not to --sweep')
     rows = []
     for steps, weights in evallib.parse_sweep(_SWEEP.value):
       s = evallib.settings_from_config(c, steps, weights)
@@ -108,8 +109,6 @@ def main(argv):
       def on_pair(k, pair):
         done[k] = pair
         partial.save(part, key, done)
-    elif _RESUME.value:
-      raise ValueError('--resume needs --json (the partial results live in <json>.partial)')
     r = evallib.evaluate(c, models, params, c.tasks, s, records_dir=_RECORDS.value or c.records_dir,
                  progress=not _NO_PROGRESS.value, done=done, on_pair=on_pair)
     out = dict(base, planner=planner, **r)
@@ -118,7 +117,7 @@ def main(argv):
     print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "
           f"{r['episodes_per_second']} episodes/s on {base['device']}")
   if _JSON.value:
-    cli.write_json_atomic(_JSON.value, json.loads(json.dumps(out, default=float)))
+    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
     if os.path.exists(partial.partial_path(_JSON.value)):
       os.remove(partial.partial_path(_JSON.value))
     print(f'wrote {_JSON.value}')

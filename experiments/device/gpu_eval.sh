@@ -7,8 +7,6 @@ T0=$(date +%s); CALL=${1:-540}; EP=${2:-100}; METHODS=${3:-"oracle_subgoal cotdi
 source experiments/device/setup.sh
 REL=${REL:-runs/gpu_release}; TAG=${TAG:-}
 mkdir -p .state/eval
-# A stage that gpu_run.sh could only bring back unfinished is evaluated as it is (its manifest says the
-# step), named through the eval config's ckpt paths so that the release dir itself stays as train_all wrote it.
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break

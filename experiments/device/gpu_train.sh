@@ -13,13 +13,14 @@ timeout $(( $(left) - 40 )) python3 -m experiments.train_all --config=experiment
   --config.workdir=runs/$N --stage_steps ${STEPS:?STEPS=<stage>=<steps>,...} --minutes $M --resume \
   --export $EXP --noprogress ${EXTRA:-} 2>&1 | xla_quiet > $LOG
 tail -n 12 $LOG | cut -c1-300
-for s in $(echo $STEPS | tr ',' ' ' | sed 's/=[0-9]*//g'); do
+STAGES=$(echo $STEPS | tr ',' ' ' | sed 's/=[0-9]*//g')
+for s in $STAGES; do
   if [ -d runs/$N/$s/ckpt ] && [ ! -d $EXP/$s ] && [ "$(left)" -gt 45 ]; then
     timeout 40 python3 -m experiments.export --ckpt runs/$N/$s/ckpt --out $EXP/${s}_partial > /dev/null 2>&1 \
       && echo "exported unfinished $s as $EXP/${s}_partial"
   fi
   [ -d $EXP/$s ] && rm -rf $EXP/${s}_partial
 done
-STAGES_OUT=$(for s in $(echo $STEPS | tr ',' ' ' | sed 's/=[0-9]*//g'); do ls -d $EXP/$s $EXP/${s}_partial 2>/dev/null; done)
+STAGES_OUT=$(for s in $STAGES; do ls -d $EXP/$s $EXP/${s}_partial 2>/dev/null; done)
 tar -cf - .state/$N $STAGES_OUT runs/$N/*/logs 2>/dev/null | split -b 15M - $OUT/$N.tar.part
 echo "$N call took $(( $(date +%s) - T0 )) s"
