@@ -217,7 +217,10 @@ def test_tasks_at_level_match_where_combo_exists_and_eval_refuses_others_up_fron
       buildable.append(name)
     except ValueError:
       pass
-  assert tuple(buildable) == registry.tasks_at_level('L3-combo') and 0 < len(buildable) < len(envcfg.TASKS)
+  assert tuple(buildable) == registry.tasks_at_level('L3-combo')
+  # The six pick-place tasks; the two sweeps (push, constraints family) have no combo.
+  assert set(buildable) == {t for t in envcfg.TASKS if envcfg.FAMILY_OF_TASK[t] != 'constraints'}
+  assert len(buildable) == 6
   assert registry.tasks_at_level('L2') == tuple(envcfg.TASKS)
   c = eval_configs.get_config('tiny')
   c.level, c.tasks = 'L3-combo', ('rearrange', 'sweep_without_exceeding')

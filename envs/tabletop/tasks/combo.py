@@ -24,7 +24,8 @@ Oracle: the base oracle until the base is done, then one primitive: stack a on b
 modulo 90 degrees so the proxy boxes line up), or turn a in place by the smallest turn that reaches the
 goal yaw modulo its symmetry.
 
-The sweep tasks (push primitive) have no L3-combo: Combo raises ValueError for them.
+The sweep tasks (push primitive) have no L3-combo: `supports` says which tasks have one, and Combo
+raises ValueError for the others.
 """
 from __future__ import annotations
 
@@ -75,12 +76,18 @@ def _bits_f32(x):
   return jax.lax.bitcast_convert_type(x, jnp.float32)
 
 
+def supports(task) -> bool:
+  """Whether `task` (an L1 task object) has an L3-combo: pick-place tasks outside the constraints
+  family, whose goals an appended stack or rotate would contradict."""
+  return getattr(task, 'primitive', None) == 'pick_place' and task.family != 'constraints'
+
+
 @dataclasses.dataclass(frozen=True)
 class Combo:
   base: Any
 
   def __post_init__(self):
-    if getattr(self.base, 'primitive', None) != 'pick_place' or self.base.family == 'constraints':
+    if not supports(self.base):
       raise ValueError(f'L3-combo exists only for pick-place tasks (rearrange and reasoning families); '
                        f'{self.base.name!r} ({self.base.family}, {self.base.primitive}) has none')
 

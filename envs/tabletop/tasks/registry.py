@@ -47,14 +47,11 @@ def _lookup(module, name: str):
 
 
 def tasks_at_level(level: str) -> tuple:
-  """The tasks that exist at `level`: all of them, except at L3-combo (pick-place families only)."""
+  """The tasks that exist at `level`: all of them, except at L3-combo (combo.supports decides)."""
   if level != 'L3-combo':
     return tuple(config.TASKS)
-  return tuple(t for t in config.TASKS if config.FAMILY_OF_TASK[t] in COMBO_FAMILIES)
-
-
-# combo.Combo's rule (pick-place primitives outside the constraints family), by family.
-COMBO_FAMILIES = ('rearrange', 'reasoning')
+  from envs.tabletop.tasks import combo
+  return tuple(t for t in config.TASKS if combo.supports(get_task(t)))
 
 
 def get_task(name: str, level: str = 'L1'):
