@@ -33,6 +33,7 @@ import numpy as np
 
 from cotdiff_jax import models as models_lib
 from cotdiff_jax.diffusion import guidance, samplers, targets
+from cotdiff_jax.nn import layers
 from envs import rollout
 
 METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'oracle_subgoal')
@@ -45,11 +46,18 @@ _ALIGN = guidance.COND_NAMES.index('align')
 
 @dataclasses.dataclass(frozen=True)
 class PlannerSettings:
-  """Sampler settings; None = the model config's value."""
+  """Sampler settings; None = the model config's value.
+
+  gate: None = off; else the subgoal keeps the current frame wherever the mask predictor D (on S's
+  tokens) gives a patch a change probability at or below `gate`, after growing D's patches by
+  `gate_dilate` patches each way. Not in the paper: a test-time remedy for a planner that draws objects
+  on pixels the step leaves alone (docs/training.md, session 11). CoTDiffusion only (it needs S)."""
   steps: int | None = None
   eta: float | None = None
   weights: tuple | None = None
   levels: tuple | None = None
+  gate: float | None = None
+  gate_dilate: int = 1
 
   def resolve(self, model_cfg) -> 'PlannerSettings':
     d = model_cfg.diffusion
@@ -58,7 +66,9 @@ class PlannerSettings:
     return PlannerSettings(steps=int(self.steps or d.sample_steps),
                            eta=float(d.eta if self.eta is None else self.eta),
                            weights=tuple(float(w) for w in weights),
-                           levels=tuple(tuple(l) for l in levels))
+                           levels=tuple(tuple(l) for l in levels),
+                           gate=None if self.gate is None else float(self.gate),
+                           gate_dilate=int(self.gate_dilate))
 
 
 def guidance_patterns(levels, use_align: bool) -> np.ndarray:
@@ -67,6 +77,21 @@ def guidance_patterns(levels, use_align: bool) -> np.ndarray:
   if not use_align:
     pat[:, _ALIGN] = True
   return pat
+
+
+def gate_mask(models, planner_params, z_align, image_shape, threshold: float, dilate: int):
+  """bool [B, V, H, W]: the pixels of the patches D calls changed (probability > threshold), each grown
+  by `dilate` patches (a square window), at image size (H, W) = image_shape."""
+  prob = jax.nn.sigmoid(models.mask_logits(planner_params, z_align))      # [B, V, h, w]
+  hit = (prob > threshold).astype(jnp.float32)
+  if dilate:
+    win = 2 * dilate + 1
+    hit = jax.lax.reduce_window(hit, 0.0, jax.lax.max, (1, 1, win, win), (1, 1, 1, 1), 'SAME')
+  (h, w), (big_h, big_w) = hit.shape[-2:], image_shape
+  if big_h % h or big_w % w:
+    raise ValueError(f'mask grid {(h, w)} does not tile the image {(big_h, big_w)}')
+  hit = jnp.repeat(jnp.repeat(hit, big_h // h, axis=2), big_w // w, axis=3)
+  return hit > 0.5
 
 
 def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: PlannerSettings,
@@ -91,7 +116,13 @@ def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: Plann
   x_T = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), xi.shape[1:], jnp.float32))(keys)
   out = samplers.ddim_sample(model_fn, models.schedule, x_T, jax.random.fold_in(keys[0], 1), s.steps,
                              s.eta, models.cfg.diffusion.prediction, models.cfg.diffusion.clip_x0)
-  return targets.decode(out, xi, targets.is_residual(models.cfg.diffusion))
+  gen = targets.decode(out, xi, targets.is_residual(models.cfg.diffusion))
+  if s.gate is None:
+    return gen
+  if not use_align:
+    raise ValueError('PlannerSettings.gate needs the alignment module (method cotdiff)')
+  keep = gate_mask(models, planner_params, cond.z_align, xi.shape[2:4], s.gate, s.gate_dilate)
+  return jnp.where(keep[..., None], gen, layers.to_unit_range(xi))
 
 
 def episode_prompt(states, tokens=None, img_ref=None, mask=None) -> models_lib.Prompt:

@@ -235,6 +235,51 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result(small_planner):
   np.testing.assert_allclose(np.asarray(fast), np.asarray(full), atol=2e-4)
 
 
+def test_mask_gate_keeps_the_frame_outside_the_grown_patches_of_d(small_planner):
+  cfg, models, pp = small_planner
+  # Fresh weights draw no change at all (E's last layer starts at zero): nudge them so that they do.
+  leaves, tree = jax.tree.flatten(pp)
+  noise = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+  pp = jax.tree.unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, noise)])
+  img, prompt = models.dummy_inputs(2)
+  img = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
+  keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  run = lambda **kw: np.asarray(jax.jit(lambda pp: planner_lib.sample_subgoal(
+      models, pp, img, img, prompt, keys, planner_lib.PlannerSettings(steps=2, **kw)))(pp))
+  free = run()
+  cond = models.condition(pp, img, img, prompt)
+  prob = np.asarray(jax.nn.sigmoid(models.mask_logits(pp, cond.z_align)))       # [B, V, h, w]
+  threshold = float(np.quantile(prob, 0.9))          # a few patches on: both branches show
+  # Reference: grow each patch over its (2d+1)^2 neighbours by hand, then blow it up to pixels.
+  h, w = prob.shape[-2:]
+  big_h, big_w = img.shape[2:4]
+  for dilate in (0, 1):
+    on = prob > threshold
+    grown = np.zeros_like(on)
+    for i in range(h):
+      for j in range(w):
+        grown[..., i, j] = on[..., max(i - dilate, 0):i + dilate + 1, max(j - dilate, 0):j + dilate + 1].any((-1, -2))
+    keep = grown.repeat(big_h // h, 2).repeat(big_w // w, 3)
+    got = np.asarray(planner_lib.gate_mask(models, pp, cond.z_align, (big_h, big_w), threshold, dilate))
+    np.testing.assert_array_equal(got, keep)
+    assert 0 < keep.mean() < 1
+  gated = run(gate=threshold, gate_dilate=dilate)       # one sampler compile: dilation 1
+  frame = img.astype(np.float32) / 127.5 - 1.0
+  np.testing.assert_allclose(gated[~keep], frame[~keep], atol=1e-6)  # the current frame
+  np.testing.assert_allclose(gated[keep], free[keep], atol=1e-6)     # the free sample, unchanged
+  assert np.abs(free[~keep] - frame[~keep]).max() > 0.1             # which differ: the gate did work
+  with pytest.raises(ValueError, match='alignment'):
+    planner_lib.sample_subgoal(models, pp, img, img, prompt, keys, planner_lib.PlannerSettings(steps=2, gate=0.5),
+                               use_align=False)
+  c = eval_configs.get_config('tiny')
+  c.planner.gate = 1.5
+  with pytest.raises(ValueError, match='planner.gate'):
+    eval_configs.validate(c)
+  c.planner.gate, c.method = 0.3, 'susie'
+  with pytest.raises(ValueError, match='only cotdiff'):
+    eval_configs.validate(c)
+
+
 def test_episode_context_gives_the_same_condition_as_recomputing_it(small_planner):
   """The closed loop encodes x_0 and the prompt once per episode (loop.prepare); the condition E sees
   (and so every subgoal, which depends on x_0 and the prompt only through it) must equal the one

@@ -120,6 +120,8 @@ def test_subgoal_error_separates_changed_and_still_pixels():
   assert g['change_mse'] == 0.0 and g['still_mse'] > 0.0 and g['mse'] > 0.0
   with pytest.raises(ValueError, match='change_mask'):
     pixels.subgoal_pixel_errors(true, true, prev, mask[:, 0])
-  assert evallib.parse_sampler_setting('10:1,2') == (10, (1.0, 2.0)) and evallib.parse_sampler_setting('0:') == (0, None)
+  assert evallib.parse_sampler_setting('10:1,2') == (10, (1.0, 2.0), None)
+  assert evallib.parse_sampler_setting('0:') == (0, None, None)
+  assert evallib.parse_sampler_setting('10:1,1@0.3') == (10, (1.0, 1.0), 0.3)
   with pytest.raises(ValueError, match='STEPS:W1,W2'):
     evallib.parse_sampler_setting('ten:1')

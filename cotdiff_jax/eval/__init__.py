@@ -142,13 +142,16 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
   return models, params, prov
 
 
-def settings_from_config(c, steps=None, weights=None):
+def settings_from_config(c, steps=None, weights=None, gate=None):
+  """The planner settings of eval config c; steps / weights / gate (a float, or < 0 = off) override it."""
   from cotdiff_jax import planner as planner_lib
   p = c.planner
+  gate = p.gate if gate is None else gate
   return planner_lib.PlannerSettings(
       steps=(steps if steps is not None else p.steps) or None,
       eta=None if p.eta < 0 else float(p.eta),
-      weights=tuple(weights) if weights is not None else (tuple(p.weights) or None))
+      weights=tuple(weights) if weights is not None else (tuple(p.weights) or None),
+      gate=None if gate < 0 else float(gate), gate_dilate=int(p.gate_dilate))
 
 
 _ENVS = {}
@@ -228,17 +231,26 @@ def combine_pairs(done: dict, tasks, seeds) -> dict:
 
 
 def settings_dict(s):
-  return {'steps': s.steps, 'eta': s.eta, 'weights': list(s.weights), 'levels': [list(l) for l in s.levels]}
+  out = {'steps': s.steps, 'eta': s.eta, 'weights': list(s.weights), 'levels': [list(l) for l in s.levels]}
+  if s.gate is not None:   # absent when off, so rows and partial files of ungated runs keep their keys
+    out.update(gate=s.gate, gate_dilate=s.gate_dilate)
+  return out
 
 
-def parse_sampler_setting(text: str) -> tuple[int, tuple | None]:
-  """'STEPS:W1,W2' -> (steps, weights); '10:' or '0:' -> (10, None) / (0, None): the model config's."""
-  steps, _, weights = text.partition(':')
+def parse_sampler_setting(text: str) -> tuple[int, tuple | None, float | None]:
+  """'STEPS:W1,W2[@GATE]' -> (steps, weights, gate); '10:' or '0:' -> (10, None, None) / (0, None, None):
+  the model config's steps and weights, no mask gate. '10:1,1@0.3' gates at D's probability 0.3."""
+  head, _, gate = text.partition('@')
+  steps, _, weights = head.partition(':')
   try:
     w = tuple(float(x) for x in weights.split(',')) if weights.strip() else None
-    return int(steps or 0), w
+    g = float(gate) if gate.strip() else None
+    if g is not None and not 0 <= g < 1:
+      raise ValueError
+    return int(steps or 0), w, g
   except ValueError:
-    raise ValueError(f"{text!r}: expected 'STEPS:W1,W2', e.g. '10:1,2'") from None
+    raise ValueError(f"{text!r}: expected 'STEPS:W1,W2' or 'STEPS:W1,W2@GATE' (GATE in [0, 1)), "
+                     "e.g. '10:1,2' or '10:1,1@0.3'") from None
 
 
 def parse_sweep(spec: str):

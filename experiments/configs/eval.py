@@ -47,6 +47,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
       steps=10 if preset == 'gpu' else 0,   # DDIM steps (0 = the model config's sample_steps)
       eta=-1.0,                             # < 0 = the model config's
       weights=(),                           # () = the model config's guidance weights
+      # Mask gate (planner.PlannerSettings.gate; not in the paper): < 0 = off; else the subgoal keeps
+      # the current frame outside the patches D gives a change probability above it, grown by
+      # gate_dilate patches. cotdiff only.
+      gate=-1.0,
+      gate_dilate=1,
   ))
   c.records_dir = ''            # '' = no per-episode records
   c.record_images = True
@@ -98,4 +103,12 @@ def validate(c) -> None:
     bad('compute_dtype', c.compute_dtype, COMPUTE_DTYPES)
   if c.planner.steps < 0:
     bad('planner.steps', c.planner.steps, '>= 0 (0 = the model config)')
+  if c.planner.gate >= 0:
+    if not 0 <= c.planner.gate < 1:
+      bad('planner.gate', c.planner.gate, '< 0 (off) or [0, 1): a probability threshold')
+    if c.method != 'cotdiff':
+      bad('planner.gate', c.planner.gate, f'< 0 (off) for method {c.method!r}: the gate reads the '
+          'alignment module, which only cotdiff runs')
+  if not 0 <= c.planner.gate_dilate <= 4:
+    bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
   model_configs.validate_model_config(c.model)

@@ -27,10 +27,11 @@ _TASK = flags.DEFINE_string('task', 'rearrange', "task, comma list, family or 'a
 _EPISODES = flags.DEFINE_integer('episodes', 16, 'eval episodes per task (one batch)')
 _SEED = flags.DEFINE_integer('seed', 0, 'evaluation seed (eval split)')
 _CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with a diffusion stage')
-_SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2' (0 / empty = the model config's)")
+_SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2[@GATE]' (0 / empty = the model "
+                                      "config's; @GATE: the mask gate at D's probability GATE)")
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
-def parse_setting(text: str) -> tuple[int, tuple | None]:
+def parse_setting(text: str) -> tuple[int, tuple | None, float | None]:
   try:
     return evallib.parse_sampler_setting(text)
   except ValueError as e:
@@ -59,18 +60,19 @@ def main(argv):
     chains[task] = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
   rows = []
-  for steps, weights in settings_list:
-    settings = evallib.settings_from_config(c, steps=steps, weights=weights)
+  for steps, weights, gate in settings_list:
+    settings = evallib.settings_from_config(c, steps=steps, weights=weights,
+                                            gate=-1.0 if gate is None else gate)
     resolved = settings.resolve(models.cfg)
     generate = chainlib.make_generator(models, settings)
     for task, chain in chains.items():
       gen, true = chainlib.pairs(generate(params['planner'], chain, keys, 'teacher_forced'), chain)
       prev, _ = chainlib.pairs(np.asarray(chain['frames'])[:, :-1], chain)   # x_k of the same steps
       mask, _ = chainlib.pairs(np.asarray(chain['change_mask']), chain)
-      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights),
+      row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights), gate=resolved.gate,
                  **pixels.subgoal_pixel_errors(gen, true, prev, mask))
       rows.append(row)
-      print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']}: mse {row['mse']:.4f} "
+      print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']} gate {row['gate']}: mse {row['mse']:.4f} "
             f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
             f"{row['copy_change_mse']:.4f}), still pixels {row['still_mse']:.4f}, "
             f"{row['changed_fraction']:.1%} changed, n {row['n']}", flush=True)
