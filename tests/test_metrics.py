@@ -125,3 +125,9 @@ def test_subgoal_error_separates_changed_and_still_pixels():
   assert evallib.parse_sampler_setting('10:1,1@0.3') == (10, (1.0, 1.0), 0.3)
   with pytest.raises(ValueError, match='STEPS:W1,W2'):
     evallib.parse_sampler_setting('ten:1')
+  with pytest.raises(ValueError, match='GATE in'):
+    evallib.parse_sampler_setting('10:1,1@1.5')
+  gate = np.zeros_like(mask)
+  gate[:, :, 0:4, 0:3] = True                     # holds the source (4 px) and half the target (2 of 4)
+  cov = pixels.gate_coverage(gate, mask)
+  assert cov['gate_fraction'] == pytest.approx(12 / 64) and cov['gate_recall'] == pytest.approx(6 / 8)

@@ -22,3 +22,14 @@ def subgoal_pixel_errors(gen_u8, true_u8, prev_u8, change_mask) -> dict:
   return dict(mse=float(sq.mean()), copy_mse=float(sq_copy.mean()),
               change_mse=mean_on(sq, changed), copy_change_mse=mean_on(sq_copy, changed),
               still_mse=mean_on(sq, ~changed), changed_fraction=float(changed.mean()), n=int(g.shape[0]))
+
+
+def gate_coverage(gate_mask, change_mask) -> dict:
+  """How a mask gate (planner.gate_mask) sits on the true change, over bool [M, V, H, W] masks:
+    gate_fraction  the share of pixels E may draw on;
+    gate_recall    the share of the truly changed pixels inside it (what the gate cannot cut away)."""
+  g, c = np.asarray(gate_mask, bool), np.asarray(change_mask, bool)
+  if g.shape != c.shape:
+    raise ValueError(f'gate mask {g.shape} and change mask {c.shape} must have one shape')
+  return dict(gate_fraction=float(g.mean()),
+              gate_recall=float((g & c).sum() / c.sum()) if c.any() else float('nan'))

@@ -12,9 +12,12 @@ Per setting (DDIM steps : guidance weights) and task it prints, over the steps t
              showing a moved object in x_k or x_{k+1}, from object ids (the mask stage 1 learns);
   still_mse  the error on all other pixels (what a planner that invents objects pays).
 A planner that helps F has mse below copy_mse, and change_mse well below copy's change error.
+With a mask gate (@GATE) it also gives gate_fraction, the share of pixels the gate lets E draw on, and
+gate_recall, the share of the changed pixels inside the gate.
 """
 from __future__ import annotations
 
+import functools
 import json
 
 from absl import app, flags
@@ -59,6 +62,19 @@ def main(argv):
     run = rollout.make_rollout_fn(eval_configs.make_eval_env(c, task, c.level))
     chains[task] = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
+  from cotdiff_jax import models as models_lib, planner as planner_lib
+
+  @functools.partial(jax.jit, static_argnums=(4, 5))
+  def gate_at(pp, x0, xk, ctx, threshold, dilate):
+    z_align = models.condition(pp, x0, xk, None, ctx).z_align
+    return planner_lib.gate_mask(models, pp, z_align, xk.shape[2:4], threshold, dilate)
+
+  def teacher_forced_gate(pp, chain, s):
+    """bool [B, N, V, H, W]: the gate at every step k, from the true x_k (as the teacher-forced subgoals)."""
+    frames = np.asarray(chain['frames'])
+    ctx = models.episode_context(pp, frames[:, 0], models_lib.Prompt.from_batch(chain))
+    return np.stack([np.asarray(gate_at(pp, frames[:, 0], frames[:, k], ctx, s.gate, s.gate_dilate))
+                     for k in range(frames.shape[1] - 1)], 1)
   rows = []
   for steps, weights, gate in settings_list:
     settings = evallib.settings_from_config(c, steps=steps, weights=weights,
@@ -71,11 +87,16 @@ def main(argv):
       mask, _ = chainlib.pairs(np.asarray(chain['change_mask']), chain)
       row = dict(task=task, steps=resolved.steps, weights=list(resolved.weights), gate=resolved.gate,
                  **pixels.subgoal_pixel_errors(gen, true, prev, mask))
+      if resolved.gate is not None:
+        gate, _ = chainlib.pairs(teacher_forced_gate(params['planner'], chain, resolved), chain)
+        row.update(gate_dilate=resolved.gate_dilate, **pixels.gate_coverage(gate, mask))
       rows.append(row)
+      gated = (f", gate on {row['gate_fraction']:.1%} of pixels holding {row['gate_recall']:.1%} of the changed"
+               if row['gate'] is not None else '')
       print(f"[subgoal_error] {task} steps {row['steps']} weights {row['weights']} gate {row['gate']}: mse {row['mse']:.4f} "
             f"(copy {row['copy_mse']:.4f}), changed pixels {row['change_mse']:.4f} (copy "
             f"{row['copy_change_mse']:.4f}), still pixels {row['still_mse']:.4f}, "
-            f"{row['changed_fraction']:.1%} changed, n {row['n']}", flush=True)
+            f"{row['changed_fraction']:.1%} changed, n {row['n']}{gated}", flush=True)
   if _JSON.value:
     cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
                                  'device': cli.device_description(), 'eval_seed': _SEED.value,
