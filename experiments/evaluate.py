@@ -107,11 +107,16 @@ def main(argv):
         print(f'note: starting afresh over {part} (pass --resume to continue it)', flush=True)
 
       def on_pair(k, pair):
-        done[k] = pair
+        done[k] = dict(pair, device=base['device'])   # a resumed run may run on another machine
         partial.save(part, key, done)
     r = evallib.evaluate(c, models, params, c.tasks, s, records_dir=_RECORDS.value or c.records_dir,
                  progress=not _NO_PROGRESS.value, done=done, on_pair=on_pair)
     out = dict(base, planner=planner, **r)
+    if done:
+      out['pair_devices'] = partial.devices_of(done, [evallib.pair_key(t, x) for t in c.tasks for x in c.seeds])
+      if set(out['pair_devices']) != {base['device']}:
+        print(f"note: the (task, seed) pairs ran on {out['pair_devices']}; 'device' is this process's",
+              flush=True)
     print(tables.markdown({c.method: r['summary']}))
     print(f"failures: {r['failures']}")
     print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "

@@ -98,7 +98,7 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
   saved = {}
 
   def stop_after_four(k, pair):
-    saved[k] = pair
+    saved[k] = dict(pair, device='machine A')     # as experiments.evaluate saves them
     partial.save(part, key, saved)
     if len(saved) == 4:
       raise KeyboardInterrupt   # a device call's timeout, mid-run
@@ -113,6 +113,9 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
   resumed = evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False, done=done)
   assert ran == [('same_shape', 1), ('same_shape', 2)], 'only the pairs not done run again'
   assert json.dumps(resumed, default=float, sort_keys=True) == json.dumps(whole, default=float, sort_keys=True)
+  done['same_shape/s1'] = {}                            # a pair saved by an older version, without one
+  assert partial.devices_of(done, ['rearrange/s0', 'same_shape/s0', 'same_shape/s1']) == {
+      'machine A': 2, 'unrecorded': 1}
   with pytest.raises(ValueError, match='episodes_per_task_seed'):
     partial.load(part, dict(key, episodes_per_task_seed=100))
 

@@ -1,6 +1,7 @@
 """The partial file of an interrupted evaluation (experiments.evaluate --resume; docs/evaluation.md).
 
-  <json>.partial = {"key": run_key(...), "pairs": {"<task>/s<seed>": {"outcome", "timing", "failures"}}}
+  <json>.partial = {"key": run_key(...),
+                    "pairs": {"<task>/s<seed>": {"outcome", "timing", "failures", "device"}}}
 
 Written after every finished (task, seed) pair, atomically; a resumed run skips the pairs it holds and
 refuses a file written with other settings, since resuming those would mix two experiments in one table.
@@ -46,3 +47,12 @@ def load(path: str, key: dict) -> dict:
                      f'{[got["key"].get(k) for k in differs]} there, {[key.get(k) for k in differs]} now); '
                      'delete it or run without --resume')
   return got['pairs']
+
+
+def devices_of(pairs: dict, keys) -> dict:
+  """{device description: number of the given pairs it ran}; 'unrecorded' for pairs saved without one."""
+  out = {}
+  for k in keys:
+    d = pairs[k].get('device', 'unrecorded')
+    out[d] = out.get(d, 0) + 1
+  return out
