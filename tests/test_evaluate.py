@@ -250,8 +250,9 @@ def test_mask_gate_keeps_the_frame_outside_the_grown_patches_of_d(small_planner)
   run = lambda **kw: np.asarray(jax.jit(lambda pp: planner_lib.sample_subgoal(
       models, pp, img, img, prompt, keys, planner_lib.PlannerSettings(steps=2, **kw)))(pp))
   free = run()
-  cond = models.condition(pp, img, img, prompt)
-  prob = np.asarray(jax.nn.sigmoid(models.mask_logits(pp, cond.z_align)))       # [B, V, h, w]
+  # Jitted: the planner's apply op by op is slow on a CPU.
+  z_align = jax.jit(lambda pp: models.condition(pp, img, img, prompt).z_align)(pp)
+  prob = np.asarray(jax.nn.sigmoid(jax.jit(models.mask_logits)(pp, z_align)))   # [B, V, h, w]
   threshold = float(np.quantile(prob, 0.9))          # a few patches on: both branches show
   # Reference: grow each patch over its (2d+1)^2 neighbours by hand, then blow it up to pixels.
   h, w = prob.shape[-2:]
@@ -263,7 +264,8 @@ def test_mask_gate_keeps_the_frame_outside_the_grown_patches_of_d(small_planner)
       for j in range(w):
         grown[..., i, j] = on[..., max(i - dilate, 0):i + dilate + 1, max(j - dilate, 0):j + dilate + 1].any((-1, -2))
     keep = grown.repeat(big_h // h, 2).repeat(big_w // w, 3)
-    got = np.asarray(planner_lib.gate_mask(models, pp, cond.z_align, (big_h, big_w), threshold, dilate))
+    got = np.asarray(jax.jit(lambda pp, z: planner_lib.gate_mask(models, pp, z, (big_h, big_w), threshold,
+                                                                 dilate))(pp, z_align))
     np.testing.assert_array_equal(got, keep)
     assert 0 < keep.mean() < 1
   gated = run(gate=threshold, gate_dilate=dilate)       # one sampler compile: dilation 1
