@@ -79,6 +79,11 @@ def guidance_patterns(levels, use_align: bool) -> np.ndarray:
   return pat
 
 
+def gate_in_range(gate: float) -> bool:
+  """Whether `gate` is a mask-gate threshold: a probability in [0, 1) (at 1 nothing could be drawn)."""
+  return 0 <= gate < 1
+
+
 def gate_mask(models, planner_params, z_align, image_shape, threshold: float, dilate: int):
   """bool [B, V, H, W]: the pixels of the patches D calls changed (probability > threshold), each grown
   by `dilate` patches (a square window), at image size (H, W) = image_shape."""
@@ -101,6 +106,8 @@ def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: Plann
   context: models.episode_context(planner_params, x0, prompt), computed once per episode (the closed
   loop); the sample is the same as without it. Without alignment (SuSIE-style) S is not run at all."""
   s = settings.resolve(models.cfg)
+  if s.gate is not None and not use_align:
+    raise ValueError('PlannerSettings.gate needs the alignment module (method cotdiff)')
   chex.assert_equal_shape([x0, xi])
   chex.assert_axis_dimension(keys, 0, xi.shape[0])
   if use_align:
@@ -119,8 +126,6 @@ def sample_subgoal(models, planner_params, x0, xi, prompt, keys, settings: Plann
   gen = targets.decode(out, xi, targets.is_residual(models.cfg.diffusion))
   if s.gate is None:
     return gen
-  if not use_align:
-    raise ValueError('PlannerSettings.gate needs the alignment module (method cotdiff)')
   keep = gate_mask(models, planner_params, cond.z_align, xi.shape[2:4], s.gate, s.gate_dilate)
   return jnp.where(keep[..., None], gen, layers.to_unit_range(xi))
 

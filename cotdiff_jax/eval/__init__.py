@@ -240,12 +240,13 @@ def settings_dict(s):
 def parse_sampler_setting(text: str) -> tuple[int, tuple | None, float | None]:
   """'STEPS:W1,W2[@GATE]' -> (steps, weights, gate); '10:' or '0:' -> (10, None, None) / (0, None, None):
   the model config's steps and weights, no mask gate. '10:1,1@0.3' gates at D's probability 0.3."""
+  from cotdiff_jax import planner as planner_lib
   head, _, gate = text.partition('@')
   steps, _, weights = head.partition(':')
   try:
     w = tuple(float(x) for x in weights.split(',')) if weights.strip() else None
     g = float(gate) if gate.strip() else None
-    if g is not None and not 0 <= g < 1:
+    if g is not None and not planner_lib.gate_in_range(g):
       raise ValueError
     return int(steps or 0), w, g
   except ValueError:

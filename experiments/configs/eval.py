@@ -104,7 +104,7 @@ def validate(c) -> None:
   if c.planner.steps < 0:
     bad('planner.steps', c.planner.steps, '>= 0 (0 = the model config)')
   if c.planner.gate >= 0:
-    if not 0 <= c.planner.gate < 1:
+    if not planner_lib.gate_in_range(c.planner.gate):
       bad('planner.gate', c.planner.gate, '< 0 (off) or [0, 1): a probability threshold')
     if c.method != 'cotdiff':
       bad('planner.gate', c.planner.gate, f'< 0 (off) for method {c.method!r}: the gate reads the '

@@ -64,6 +64,8 @@ def main(argv):
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
   from cotdiff_jax import models as models_lib, planner as planner_lib
 
+  context = jax.jit(models.episode_context)
+
   @functools.partial(jax.jit, static_argnums=(4, 5))
   def gate_at(pp, x0, xk, ctx, threshold, dilate):
     z_align = models.condition(pp, x0, xk, None, ctx).z_align
@@ -72,7 +74,7 @@ def main(argv):
   def teacher_forced_gate(pp, chain, s):
     """bool [B, N, V, H, W]: the gate at every step k, from the true x_k (as the teacher-forced subgoals)."""
     frames = np.asarray(chain['frames'])
-    ctx = models.episode_context(pp, frames[:, 0], models_lib.Prompt.from_batch(chain))
+    ctx = context(pp, frames[:, 0], models_lib.Prompt.from_batch(chain))
     return np.stack([np.asarray(gate_at(pp, frames[:, 0], frames[:, k], ctx, s.gate, s.gate_dilate))
                      for k in range(frames.shape[1] - 1)], 1)
   rows = []
