@@ -67,7 +67,8 @@ def main(argv):
           '(no checkpoint found): the numbers measure the machinery, not a trained model.', file=sys.stderr)
   from cotdiff_jax.eval import tables
   base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
-          'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval', 'tasks': list(c.tasks),
+          'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval',
+          'benchmark_version': c.env.version, 'tasks': list(c.tasks),
           'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,
           'views': list(models.cfg.views), 'compute_dtype': models.cfg.dtype,
           'models': {w: prov[w] for w in needed},

@@ -395,7 +395,9 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
     md += ['_Image fidelity, state-grounded score and instruction following need --metric_nets '
            '(python -m experiments.train_metric_nets)._', '']
   md += ['## Sources', ''] + [f"- `{e['_file']}`: {e['method']} {e.get('level')} tasks {','.join(e.get('tasks', []))}, "
-                              f"command `{e.get('command', '?')}`, commit {e.get('git_commit', '?')}" for e in evals]
+                              f"command `{e.get('command', '?')}`, commit {e.get('git_commit', '?')}, "
+                              f"benchmark {e.get('benchmark_version') or 'not recorded (see the commit)'}"
+                              for e in evals]
   text = '\n'.join(md) + '\n'
   os.makedirs(os.path.dirname(os.path.abspath(out_md)), exist_ok=True)
   with open(out_md, 'w') as f:

@@ -180,9 +180,32 @@ def test_order_semantics():
     assert (spec.shape[:, KP:] == spec.shape[:, KP:KP + 1]).all()
     assert all(len(set(t)) == 6 for t in spec.texture[:, KP:])
     np.testing.assert_allclose(spec.init_pose[:, 0, :2], spec.init_pose[:, KP, :2])
+    # from 0.3.0 on the object never wears a base's texture (it would vanish on it in the top view)
+    assert not (spec.texture[:, :1] == spec.texture[:, KP:]).any()
     grid = {(x, y) for x in (0.375, 0.625) for y in (-0.25, 0.0, 0.25)}
     for p in spec.init_pose[:5, KP:, :2]:
       assert {(round(float(a), 3), round(float(b), 3)) for a, b in p} == grid
+
+
+def test_older_benchmark_version_keeps_its_episodes():
+  """0.2.0 stays selectable: same bases and poses as 0.3.0, only the object's texture draw differs
+  (and it can match a base there, as the published 0.2.0 numbers had it)."""
+  task, keys = R.get('pick_in_order_then_restore'), jax.random.split(jax.random.key(3), 64)
+  specs = {}
+  for version in ('0.2.0', '0.3.0'):
+    cfg = config.env_config('pick_in_order_then_restore')
+    cfg.version = version
+    specs[version] = jax.tree_util.tree_map(
+        np.asarray, jax.jit(jax.vmap(lambda k: task.sample(k, 'L1', cfg)))(keys))
+  old, new = specs['0.2.0'], specs['0.3.0']
+  np.testing.assert_array_equal(old.texture[:, KP:], new.texture[:, KP:])
+  np.testing.assert_array_equal(old.init_pose, new.init_pose)
+  assert (old.texture[:, :1] == old.texture[:, KP:]).any(1).sum() >= 5
+  assert not (new.texture[:, :1] == new.texture[:, KP:]).any()
+  bad = config.env_config('pick_in_order_then_restore')
+  bad.version = '0.1.0'
+  with pytest.raises(ValueError, match=r"version='0.1.0' is invalid"):
+    config.validate_env_config(bad)
 
 
 def test_prompts_render():

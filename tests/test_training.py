@@ -215,6 +215,17 @@ def test_init_from_a_release_continues_its_weights_and_counts_its_steps(tmp_path
   prov = evallib._provenance({}, str(tmp_path / 'rel2'), meta2)
   assert prov['steps_before'] == 4 and prov['total_steps'] == 8
   assert prov['examples_seen'] == 8 * c.per_device_batch
+  # Weights trained on an older benchmark version continue (and say so); another env config is refused.
+  manifest_path = tmp_path / 'rel' / release.MANIFEST
+  manifest = json.loads(manifest_path.read_text())
+  manifest['env_config']['version'] = '0.2.0'
+  manifest_path.write_text(json.dumps(manifest))
+  _, _, notes = loop.init_stage_params(c, 'policy', models, model_cfg, meta)
+  assert notes['init_from_benchmark_version'] == '0.2.0'
+  manifest['env_config']['placement_tries'] += 1
+  manifest_path.write_text(json.dumps(manifest))
+  with pytest.raises(ValueError, match='env_config.placement_tries'):
+    loop.init_stage_params(c, 'policy', models, model_cfg, meta)
   # Weights of another model are refused, naming the field.
   d = tiny(tmp_path / 'd')
   d.init_from = str(tmp_path / 'rel')

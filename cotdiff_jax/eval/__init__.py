@@ -70,9 +70,12 @@ def _provenance(tree, directory, meta) -> dict:
   if not directory:
     return {'source': 'fresh', 'params': _count(tree)}
   keep = ('stage', 'step', 'git_commit', 'env_config_hash', 'saved_at', 'tasks', 'global_batch',
-          'policy_head', 'release_sha256', 'release_dtype', 'steps_before', 'init_from')
+          'policy_head', 'release_sha256', 'release_dtype', 'steps_before', 'init_from',
+          'init_from_benchmark_version')
   out = {'source': os.path.abspath(directory), 'params': _count(tree)}
   out.update({k: meta.get(k) for k in keep if k in meta})
+  if (meta.get('env_config') or {}).get('version'):
+    out['benchmark_version'] = meta['env_config']['version']   # of the training data
   tc = meta.get('train_config') or {}
   if tc:
     out['data'] = tc.get('data')

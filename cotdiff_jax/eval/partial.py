@@ -25,7 +25,8 @@ def run_key(base: dict, planner: dict) -> dict:
             for w, m in base['models'].items()}
   key = {'method': base['method'], 'level': base['level'], 'preset': base['preset'],
          'episodes_per_task_seed': base['episodes_per_task_seed'], 'batch': base['batch'],
-         'views': base['views'], 'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner}
+         'views': base['views'], 'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner,
+         'benchmark_version': base.get('benchmark_version')}
   return json.loads(json.dumps(key, default=float))
 
 

@@ -73,8 +73,16 @@ def resolve_stage1_dir(c) -> str | None:
   return p
 
 
-# What the weights that start a continued run (train config init_from) must share with it.
-INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config_hash', 'policy_head', 'train_config.diffusion.variant')
+# What the weights that start a continued run (train config init_from) must share with it. The env
+# config is compared without its benchmark version: weights trained on an older version may go on
+# training on the current one (the notes record the version they came from).
+INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config', 'policy_head', 'train_config.diffusion.variant')
+
+
+def _env_without_version(meta: dict) -> dict:
+  env = dict(meta.get('env_config') or {})
+  env.pop('version', None)
+  return dict(meta, env_config=env)
 
 
 def load_init_from(c, params, meta: dict):
@@ -85,7 +93,7 @@ def load_init_from(c, params, meta: dict):
   want = dict(meta)
   if old.get('train_config') is None:
     want = {k: v for k, v in want.items() if k != 'train_config'}
-  checkpoint.check_compatible(old, want, INIT_FROM_FIELDS)
+  checkpoint.check_compatible(_env_without_version(old), _env_without_version(want), INIT_FROM_FIELDS)
   if jax.tree.structure(loaded) != jax.tree.structure(params):
     raise ValueError(f'init_from={c.init_from!r}: its parameter tree differs from this stage\'s')
   params = jax.tree.map(lambda fresh, w: jnp.asarray(w, fresh.dtype).reshape(fresh.shape), params, loaded)
@@ -95,6 +103,9 @@ def load_init_from(c, params, meta: dict):
   for k in ('stage1_ckpt', 'stage1_step'):
     if old.get(k) is not None:
       notes[k] = old[k]
+  old_version = (old.get('env_config') or {}).get('version')
+  if old_version != (want.get('env_config') or {}).get('version'):
+    notes['init_from_benchmark_version'] = old_version
   return params, notes
 
 
@@ -157,7 +168,8 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
   if has_ckpt:
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
-    for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before'):
+    for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before',
+              'init_from_benchmark_version'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:

@@ -59,7 +59,8 @@ MANIFEST_FROM_META = {
     'stage': 'stage', 'config': 'train_config', 'model_config': 'model_config', 'env_config': 'env_config',
     'env_hash': 'env_config_hash', 'command': 'command', 'steps': 'step', 'commit': 'git_commit',
     'policy_head': 'policy_head', 'global_batch': 'global_batch', 'tasks': 'tasks', 'saved_at': 'saved_at',
-    'devices': 'devices', 'steps_before': 'steps_before', 'init_from': 'init_from'}
+    'devices': 'devices', 'steps_before': 'steps_before', 'init_from': 'init_from',
+    'init_from_benchmark_version': 'init_from_benchmark_version'}
 
 
 def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'ema',

@@ -11,7 +11,7 @@ import json
 import ml_collections
 
 from envs.tabletop import assets
-from envs.tabletop.version import BENCHMARK_VERSION
+from envs.tabletop.version import BENCHMARK_VERSION, SUPPORTED_VERSIONS
 
 FAMILY_OF_TASK = {
     'rearrange': 'rearrange',
@@ -75,6 +75,8 @@ def validate_env_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the field and its allowed range."""
   def bad(field, value, allowed):
     raise ValueError(f'env config: {field}={value!r} is invalid; allowed: {allowed}')
+  if c.version not in SUPPORTED_VERSIONS:
+    bad('version', c.version, f'{SUPPORTED_VERSIONS} (older ones reproduce their published episodes)')
   if c.task not in TASKS:
     bad('task', c.task, TASKS)
   if c.level not in assets.LEVELS:

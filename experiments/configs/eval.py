@@ -67,7 +67,7 @@ def make_eval_env(c, task: str, level: str):
   """The env of (task, level) with the eval config's image size and views (which match the model's)."""
   from envs.tabletop import env as envlib
   e = envcfg.env_config(task, level)
-  for k in ('height', 'width', 'prompt_len', 'subprompt_len', 'placement_tries'):
+  for k in ('version', 'height', 'width', 'prompt_len', 'subprompt_len', 'placement_tries'):
     e[k] = c.env[k]
   e.views = tuple(c.model.views)
   e.physics = ml_collections.ConfigDict(c.env.physics.to_dict())
@@ -111,4 +111,5 @@ def validate(c) -> None:
           'alignment module, which only cotdiff runs')
   if not 0 <= c.planner.gate_dilate <= 4:
     bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
+  envcfg.validate_env_config(c.env)
   model_configs.validate_model_config(c.model)

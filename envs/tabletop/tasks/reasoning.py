@@ -24,6 +24,8 @@ Semantics follow VIMA-Bench (shared/reference/vima_bench_facts.md), with these d
   of the base again still counts as in; ours decides success on the current state.
 - pick_in_order_then_restore: 6 bases of one shape with distinct textures on a 2x3 grid
   (x in {0.375, 0.625}, y in {-0.25, 0, 0.25}); the object starts on the centre of one of them.
+  From benchmark 0.3.0 on, its texture is none of the six bases' (as VIMA-Bench's disjoint texture
+  halves); at 0.2.0 it could match a base and vanish on it in the top view.
   Progress is a stage counter: at stage 0 reaching base 2 is 'wrong_order'; at stage 1 reaching the
   original base (restoring before visiting base 2) is 'wrong_order'; the object resting on its
   original base at stage 0 (it starts there) is never counted as a met goal. Success: stage 3, i.e.
@@ -55,7 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.tabletop import assets, config, prompts
+from envs.tabletop import assets, config, prompts, version
 from envs.tabletop.tasks import base, common
 
 KP = config.FAMILY_SLOTS['reasoning']['pickable']
@@ -552,6 +554,10 @@ class _PickInOrderThenRestore(_ReasoningTask):
     by = jnp.asarray(ORDER_BASES_Y, jnp.float32)[iy]
     byaw = jnp.where(ix == 0, jnp.pi, 0.0)  # a pan's handle points away from the other row
     pick = tables['pick']
+    if version.since(cfg.version, '0.3.0'):
+      # On a base of its own texture the object vanishes from the top view (VIMA-Bench draws object
+      # and base textures from disjoint halves of its list, so it never shows this scene).
+      pick = pick & ~jnp.zeros((assets.NUM_TEXTURES,), bool).at[tex].set(True)[None, :]
     s, t, ok_o = _pairs(draws, pick, 1, distinct_shapes=False)
     slots = _empty_slots()
     for i in range(6):
