@@ -241,14 +241,16 @@ def test_unit_guidance_weights_run_one_pass_with_the_same_result(small_planner):
 def test_mask_gate_keeps_the_frame_outside_the_grown_patches_of_d(small_planner):
   cfg, models, pp = small_planner
   # Fresh weights draw no change at all (E's last layer starts at zero): nudge them so that they do.
-  leaves, tree = jax.tree.flatten(pp)
-  noise = jax.random.split(jax.random.PRNGKey(3), len(leaves))
-  pp = jax.tree.unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, noise)])
+  # One flat draw: a PRNG call per leaf cost 44 s of compiles on a CPU.
+  from jax.flatten_util import ravel_pytree
+  flat, unravel = ravel_pytree(pp)
+  pp = unravel(flat + 0.05 * jax.random.normal(jax.random.PRNGKey(3), flat.shape, flat.dtype))
   img, prompt = models.dummy_inputs(2)
   img = jax.random.randint(jax.random.PRNGKey(1), img.shape, 0, 255).astype(np.uint8)
   keys = jax.random.split(jax.random.PRNGKey(2), 2)
+  # Unit weights: one pass per step, and the free sampler is the guidance test's (a compile-cache hit).
   run = lambda **kw: np.asarray(jax.jit(lambda pp: planner_lib.sample_subgoal(
-      models, pp, img, img, prompt, keys, planner_lib.PlannerSettings(steps=2, **kw)))(pp))
+      models, pp, img, img, prompt, keys, planner_lib.PlannerSettings(steps=2, weights=(1.0, 1.0), **kw)))(pp))
   free = run()
   # Jitted: the planner's apply op by op is slow on a CPU.
   z_align = jax.jit(lambda pp: models.condition(pp, img, img, prompt).z_align)(pp)
