@@ -156,6 +156,7 @@ class ClosedLoop:
   models: Any
   method: str
   settings: PlannerSettings
+  separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax)
 
   # ---- compiled pieces ----
   @property
@@ -214,7 +215,7 @@ class ClosedLoop:
     b = obs.shape[0]
     target = jnp.zeros((b, env.num_pickable, 3), jnp.float32)
     if method == 'abstract':
-      action = m.decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)))
+      action = m.decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)), self.separation)
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
       if method == 'susie_subprompt':
@@ -228,12 +229,12 @@ class ClosedLoop:
                            use_align=(method == 'cotdiff'),
                            context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
-    action = m.decode(m.policy_apply(params['policy'], obs, subgoal))
+    action = m.decode(m.policy_apply(params['policy'], obs, subgoal), self.separation)
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
 
 
-def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None
-                     ) -> ClosedLoop:
+def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None,
+                     separation: float = 0.0) -> ClosedLoop:
   if method not in METHODS:
     raise ValueError(f'method must be one of {METHODS}, got {method!r}')
   c, e = models.cfg, env.cfg
@@ -243,7 +244,8 @@ def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSett
   if tuple(c.views) != tuple(e.views):
     raise ValueError(f'model views {tuple(c.views)} differ from the env views {tuple(e.views)}: the view '
                      'restriction must apply to planner and policy alike')
-  return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings())
+  return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings(),
+                    separation=float(separation))
 
 
 def reach_error(pos_before, pos_after, target_pos, active):

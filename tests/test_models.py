@@ -316,6 +316,36 @@ def test_patch_pointer_scores_the_pixels_under_each_token():
   assert int(jnp.argmax(logits['x1'][0])) == 5 and int(jnp.argmax(logits['y1'][0])) == 9
 
 
+def test_separated_decode_is_the_best_pair_far_enough_apart():
+  """policy.decode with a separation: the (pick, place) cell pair of highest joint log-probability among
+  pairs at least that far apart, checked against every pair of cells by brute force (the maps are small
+  enough that the top-k candidates are all cells); both maps peaking on one cell give a pick-place
+  that is not a no-op; separation 0 is the per-coordinate argmax."""
+  bx, by = 6, 8
+  layout = {'x0': (0.0, 0.6, bx), 'x1': (0.0, 0.6, bx), 'y0': (-0.4, 0.4, by), 'y1': (-0.4, 0.4, by),
+            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
+  maps = jax.random.normal(jax.random.PRNGKey(0), (5, bx, by, 2)) * 2.0
+  maps = maps.at[0, 2, 3, :].set(9.0)                      # episode 0: both maps peak on one cell
+  logits = {'yaw0': jnp.zeros((5, 4)), 'yaw1': jnp.zeros((5, 4))}
+  logits.update(policy.pick_place_logits(maps, bx, by))   # bins = pixels: its xy_maps are `maps`
+  sep = 0.25
+  got = np.asarray(policy.decode(logits, layout, sep))
+  cx = 0.0 + (np.arange(bx) + 0.5) * 0.6 / bx
+  cy = -0.4 + (np.arange(by) + 0.5) * 0.8 / by
+  cells = np.stack(np.meshgrid(cx, cy, indexing='ij'), -1).reshape(-1, 2)
+  for b in range(5):
+    lp = [np.asarray(jax.nn.log_softmax(maps[b, ..., i].reshape(-1))) for i in range(2)]
+    score = lp[0][:, None] + lp[1][None, :]
+    far = np.linalg.norm(cells[:, None] - cells[None], axis=-1) >= sep
+    i, j = np.unravel_index(np.argmax(np.where(far, score, -np.inf)), score.shape)
+    np.testing.assert_allclose(got[b, [0, 1]], cells[i], atol=1e-6)
+    np.testing.assert_allclose(got[b, [3, 4]], cells[j], atol=1e-6)
+  assert np.linalg.norm(got[0, :2] - got[0, 3:5]) >= sep
+  plain = np.asarray(policy.decode(logits, layout))
+  np.testing.assert_allclose(plain[0, [0, 1, 3, 4]], [cx[2], cy[3], cx[2], cy[3]], atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(policy.decode(logits, layout, 0.0)), plain)
+
+
 def test_image_grid_tokens_are_local_and_padding_free():
   """prompt.image_grid: each grid token pools only its own cell of one view, padded image slots add
   nothing, and the scene's layout reaches the planner's and the baseline's prompt tokens."""

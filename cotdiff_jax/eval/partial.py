@@ -27,6 +27,8 @@ def run_key(base: dict, planner: dict) -> dict:
          'episodes_per_task_seed': base['episodes_per_task_seed'], 'batch': base['batch'],
          'views': base['views'], 'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner,
          'benchmark_version': base.get('benchmark_version')}
+  if base.get('decode_separation'):   # absent when off, so that files written before it still resume
+    key['decode_separation'] = base['decode_separation']
   return json.loads(json.dumps(key, default=float))
 
 

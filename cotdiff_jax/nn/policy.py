@@ -180,6 +180,7 @@ def pick_place_logits(heatmap, bins_x: int, bins_y: int):
   for i, (kx, ky) in enumerate((('x0', 'y0'), ('x1', 'y1'))):
     out[kx] = jax.nn.logsumexp(h[..., i], axis=2)
     out[ky] = jax.nn.logsumexp(h[..., i], axis=1)
+  out['xy_maps'] = h            # the joint scores, for decoding pick and place together
   return out
 
 
@@ -212,10 +213,47 @@ def policy_loss(logits, action, symmetry_order, layout, weight=None):
   return total, metrics
 
 
-def decode(logits, layout):
-  """logits dict -> action f32 [B, 6] (argmax bin centres, action key order)."""
-  cols = [bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS]
-  return jnp.stack(cols, -1)
+# Candidate cells per map that separated decoding pairs up (the maps are peaked: F's top cell holds
+# 10-90% of the mass on pick_in_order_then_restore).
+SEPARATION_CANDIDATES = 64
+
+
+def decode(logits, layout, separation: float = 0.0):
+  """logits dict -> action f32 [B, 6] (bin centres, action key order).
+
+  separation 0: each coordinate's own argmax. separation > 0 (m; heads with joint maps, 'xy_maps'):
+  pick and place cells are chosen together, the most likely pair at least `separation` apart, since a
+  pick-place that puts the object back where it took it is a no-op no demonstration contains. Why: with
+  a source and a target that look alike, F's two maps can both peak on one of them and the closed loop
+  repeats that no-op until the step limit (docs/training.md, session 14). Yaws stay per coordinate.
+  """
+  cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
+  if separation > 0 and 'xy_maps' in logits:
+    cols.update(_separated_pick_place(logits['xy_maps'], layout, separation))
+  return jnp.stack([cols[k] for k in ACTION_KEYS], -1)
+
+
+def _separated_pick_place(maps, layout, separation: float, k: int = SEPARATION_CANDIDATES):
+  """{'x0', 'y0', 'x1', 'y1'} of the best (pick, place) pair of cells at least `separation` apart,
+  among each map's top-k cells; the best pair of all when none is that far apart."""
+  b, bx, by, _ = maps.shape
+  logp = jax.nn.log_softmax(maps.reshape(b, bx * by, 2).astype(jnp.float32), axis=1)
+  k = min(k, bx * by)
+  out, cells = {}, []
+  for i, (kx, ky) in enumerate((('x0', 'y0'), ('x1', 'y1'))):
+    score, idx = jax.lax.top_k(logp[..., i], k)
+    xy = jnp.stack([bin_centre(idx // by, *layout[kx]), bin_centre(idx % by, *layout[ky])], -1)
+    cells.append((score, xy))
+  (sp, p), (sq, q) = cells
+  pair = sp[:, :, None] + sq[:, None, :]
+  far = jnp.linalg.norm(p[:, :, None] - q[:, None, :], axis=-1) >= separation
+  pair = jnp.where(far.any((1, 2))[:, None, None] & ~far, -jnp.inf, pair)
+  best = jnp.argmax(pair.reshape(b, -1), -1)
+  ip, iq = best // k, best % k
+  rows = jnp.arange(b)
+  out['x0'], out['y0'] = p[rows, ip, 0], p[rows, ip, 1]
+  out['x1'], out['y1'] = q[rows, iq, 0], q[rows, iq, 1]
+  return out
 
 
 class AbstractPlanner(nn.Module):

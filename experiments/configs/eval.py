@@ -60,6 +60,9 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # Compute dtype of every model: 'auto' = float32 on a CPU (XLA's CPU bf16 matmuls are emulated: the
   # planner's prompt encoder ran 1.9x slower in bf16, docs/benchmarks.md) and the model config's on a GPU.
   c.compute_dtype = 'auto'
+  # m: pick and place cells decoded together, the most likely pair at least this far apart (a no-op
+  # pick-place is never demonstrated; policy.decode says why). 0 = each coordinate's own argmax.
+  c.decode_separation = 0.0
   return c
 
 
@@ -109,6 +112,8 @@ def validate(c) -> None:
     if c.method != 'cotdiff':
       bad('planner.gate', c.planner.gate, f'< 0 (off) for method {c.method!r}: the gate reads the '
           'alignment module, which only cotdiff runs')
+  if not 0 <= c.decode_separation <= 0.2:
+    bad('decode_separation', c.decode_separation, '[0, 0.2] m (0 = per-coordinate argmax)')
   if not 0 <= c.planner.gate_dilate <= 4:
     bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
   envcfg.validate_env_config(c.env)
