@@ -156,7 +156,8 @@ class ClosedLoop:
   models: Any
   method: str
   settings: PlannerSettings
-  separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax)
+  separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax;
+                               # make_closed_loop sets 0 for push tasks)
 
   # ---- compiled pieces ----
   @property
@@ -244,6 +245,10 @@ def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSett
   if tuple(c.views) != tuple(e.views):
     raise ValueError(f'model views {tuple(c.views)} differ from the env views {tuple(e.views)}: the view '
                      'restriction must apply to planner and policy alike')
+  # Pick-place only: a push's start and end are not two looks of one place, and on the sweep tasks
+  # the per-coordinate argmax did as well (docs/training.md, session 14).
+  if env.task.primitive != 'pick_place':
+    separation = 0.0
   return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings(),
                     separation=float(separation))
 

@@ -61,8 +61,9 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # planner's prompt encoder ran 1.9x slower in bf16, docs/benchmarks.md) and the model config's on a GPU.
   c.compute_dtype = 'auto'
   # m: pick and place cells decoded together, the most likely pair at least this far apart (a no-op
-  # pick-place is never demonstrated; policy.decode says why). 0 = each coordinate's own argmax.
-  c.decode_separation = 0.0
+  # pick-place is never demonstrated; policy.decode says why). 0 = each coordinate's own argmax, as every
+  # number published before session 14 (docs/training.md) was decoded.
+  c.decode_separation = 0.03
   return c
 
 
