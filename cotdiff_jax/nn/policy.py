@@ -6,7 +6,8 @@ object by yaw1 - yaw0; push ignores the yaws.
 Head: discretised bins, one categorical per coordinate (logits dict, each f32 [B, n]):
   x0, x1: cfg bins_x (default 50) over assets.WORKSPACE_X; y0, y1: bins_y (100) over WORKSPACE_Y;
   yaw0, yaw1: bins_yaw (36) over [-pi, pi). Bin k covers [lo + k*step, lo + (k+1)*step); decode takes
-  each argmax's bin centre.
+  each argmax's bin centre, or, with a separation and a head that has joint pick / place maps
+  ('xy_maps'), the best pair of cells that far apart.
 Yaw symmetry: an object of symmetry order n looks the same after a turn of 2*pi/n, so the yaw target is
 spread evenly over the bins of yaw + k*2*pi/n, k < n (soft cross-entropy). Choosing any of these for
 yaw0 and independently for yaw1 changes yaw1 - yaw0 by a multiple of the period: the same result.
