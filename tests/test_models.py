@@ -344,6 +344,10 @@ def test_separated_decode_is_the_best_pair_far_enough_apart():
   plain = np.asarray(policy.decode(logits, layout))
   np.testing.assert_allclose(plain[0, [0, 1, 3, 4]], [cx[2], cy[3], cx[2], cy[3]], atol=1e-6)
   np.testing.assert_array_equal(np.asarray(policy.decode(logits, layout, 0.0)), plain)
+  # A quarter turn in place is a rotation, not a no-op: its xy stay per coordinate.
+  turned = dict(logits, yaw1=jnp.zeros((5, 4)).at[:, 1].set(5.0))
+  got = np.asarray(policy.decode(turned, layout, sep))
+  np.testing.assert_array_equal(got[:, [0, 1, 3, 4]], plain[:, [0, 1, 3, 4]])
 
 
 def test_image_grid_tokens_are_local_and_padding_free():

@@ -217,6 +217,9 @@ def policy_loss(logits, action, symmetry_order, layout, weight=None):
 # Candidate cells per map that separated decoding pairs up (the maps are peaked: F's top cell holds
 # 10-90% of the mass on pick_in_order_then_restore).
 SEPARATION_CANDIDATES = 64
+# A decoded turn (yaw1 - yaw0) at least this large makes an in-place pick-place a rotation, not a no-op
+# (L3-combo's rotations are at least 25 degrees), so separation leaves it alone.
+SEPARATION_MAX_TURN = float(jnp.deg2rad(15.0))
 
 
 def decode(logits, layout, separation: float = 0.0):
@@ -224,13 +227,16 @@ def decode(logits, layout, separation: float = 0.0):
 
   separation 0: each coordinate's own argmax. separation > 0 (m; heads with joint maps, 'xy_maps'):
   pick and place cells are chosen together, the most likely pair at least `separation` apart, since a
-  pick-place that puts the object back where it took it is a no-op no demonstration contains. Why: with
+  pick-place that puts the object back where it took it unturned is a no-op no demonstration contains;
+  where the decoded turn is SEPARATION_MAX_TURN or more (a rotation in place) xy stay per coordinate. Why: with
   a source and a target that look alike, F's two maps can both peak on one of them and the closed loop
   repeats that no-op until the step limit (docs/training.md, session 14). Yaws stay per coordinate.
   """
   cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
   if separation > 0 and 'xy_maps' in logits:
-    cols.update(_separated_pick_place(logits['xy_maps'], layout, separation))
+    unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
+    for k, v in _separated_pick_place(logits['xy_maps'], layout, separation).items():
+      cols[k] = jnp.where(unturned, v, cols[k])
   return jnp.stack([cols[k] for k in ACTION_KEYS], -1)
 
 
