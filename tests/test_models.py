@@ -101,9 +101,12 @@ def test_shapes_and_dtypes(setup, outputs):
   assert out['mask'].shape == (B, 2, 4, 8) and out['mask'].dtype == jnp.float32
   assert out['unet'].shape == (B, 2, 16, 32, 3) and out['unet'].dtype == jnp.float32
   bx, by = m.cfg.policy.bins_x, m.cfg.policy.bins_y
+  maps = {'policy': m.cfg.policy.get('heatmap_width', 0) > 0, 'abstract': m.cfg.abstract.get('spatial', False)}
   for head in ('policy', 'abstract'):
-    assert {k: v.shape for k, v in out[head].items()} == {
-        'x0': (B, bx), 'y0': (B, by), 'yaw0': (B, 36), 'x1': (B, bx), 'y1': (B, by), 'yaw1': (B, 36)}
+    want = {'x0': (B, bx), 'y0': (B, by), 'yaw0': (B, 36), 'x1': (B, bx), 'y1': (B, by), 'yaw1': (B, 36)}
+    if maps[head]:   # a heatmap head also gives its joint pick / place maps, for separated decoding
+      want['xy_maps'] = (B, bx, by, 2)
+    assert {k: v.shape for k, v in out[head].items()} == want
   act = m.decode(out['policy'])
   assert act.shape == (B, 6) and act.dtype == jnp.float32
   assert np.all((act[:, 0] >= 0.25) & (act[:, 0] <= 0.75) & (act[:, 1] >= -0.5) & (act[:, 1] <= 0.5))
