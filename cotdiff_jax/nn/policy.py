@@ -21,6 +21,8 @@ place xy come from the fused top-view patch tokens instead (PatchPointer), yaws 
 """
 from __future__ import annotations
 
+import math
+
 import chex
 import flax.linen as nn
 import jax
@@ -219,7 +221,7 @@ def policy_loss(logits, action, symmetry_order, layout, weight=None):
 SEPARATION_CANDIDATES = 64
 # A decoded turn (yaw1 - yaw0) at least this large makes an in-place pick-place a rotation, not a no-op
 # (L3-combo's rotations are at least 25 degrees), so separation leaves it alone.
-SEPARATION_MAX_TURN = float(jnp.deg2rad(15.0))
+SEPARATION_MAX_TURN = math.radians(15.0)
 
 
 def decode(logits, layout, separation: float = 0.0):
