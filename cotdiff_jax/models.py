@@ -271,8 +271,8 @@ class Models:
     return self.abstract.apply({'params': params}, obs, prompt.tokens, prompt.img_ref, prompt.mask,
                                prompt.bank_images, prompt.bank_mask)
 
-  def decode(self, logits, separation: float = 0.0):
-    return policy.decode(logits, self.layout, separation)
+  def decode(self, logits, separation: float = 0.0, avoid=None, retry_radius: float = 0.0):
+    return policy.decode(logits, self.layout, separation, avoid, retry_radius)
 
   def policy_loss(self, logits, action, symmetry_order, weight=None):
     return policy.policy_loss(logits, action, symmetry_order, self.layout, weight)

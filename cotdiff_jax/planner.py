@@ -158,6 +158,8 @@ class ClosedLoop:
   settings: PlannerSettings
   separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax;
                                # make_closed_loop sets 0 for push tasks)
+  retry_radius: float = 0.0    # m: policy.decode's retry after a stall (0 = off; run_batch keeps the
+                               # tried primitives, `avoid`)
 
   # ---- compiled pieces ----
   @property
@@ -196,27 +198,33 @@ class ClosedLoop:
       return None
     return self._prepare(params['planner'], states, x0)
 
-  def plan(self, params, states, x0, keys, context=None):
+  def plan(self, params, states, x0, keys, context=None, avoid=None):
     """One plan step for the batch -> {'action' f32 [B, 6], 'subgoal' u8 [B, V, H, W, 3],
     'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target'}.
 
     context: prepare()'s output for this batch, or None (then recomputed here; same result).
+    avoid: policy.decode's tried primitives (pick_xy [B, M, 2], place_xy [B, M, 2], mask [B, M]) or None;
+    used only when retry_radius > 0.
     oracle_subgoal simulates the oracle's primitive with the same compiled env step the loop uses
     (one physics compile, not two); the other methods are one jitted call."""
+    avoid = avoid if self.retry_radius > 0 else None
     if self.method != 'oracle_subgoal':
-      return self._act(params, states, x0, keys, None, context)
+      return self._act(params, states, x0, keys, None, context, avoid)
     oracle_action = self._oracle_action(states)
     sim = self.step(states, oracle_action)
-    out = self._act(params, states, x0, keys, sim.obs['rgb'], None)
+    out = self._act(params, states, x0, keys, sim.obs['rgb'], None, avoid)
     return dict(out, target_pos=self.obj_pos(sim), oracle_action=oracle_action, has_target=True)
 
-  def _act_fn(self, params, states, x0, keys, subgoal, context):
+  def _decode(self, logits, avoid):
+    return self.models.decode(logits, self.separation, avoid, self.retry_radius)
+
+  def _act_fn(self, params, states, x0, keys, subgoal, context, avoid=None):
     env, m, method = self.env, self.models, self.method
     obs = states.obs['rgb']
     b = obs.shape[0]
     target = jnp.zeros((b, env.num_pickable, 3), jnp.float32)
     if method == 'abstract':
-      action = m.decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)), self.separation)
+      action = self._decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)), avoid)
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
       if method == 'susie_subprompt':
@@ -230,12 +238,12 @@ class ClosedLoop:
                            use_align=(method == 'cotdiff'),
                            context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
-    action = m.decode(m.policy_apply(params['policy'], obs, subgoal), self.separation)
+    action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid)
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
 
 
 def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None,
-                     separation: float = 0.0) -> ClosedLoop:
+                     separation: float = 0.0, retry_radius: float = 0.0) -> ClosedLoop:
   if method not in METHODS:
     raise ValueError(f'method must be one of {METHODS}, got {method!r}')
   c, e = models.cfg, env.cfg
@@ -250,7 +258,7 @@ def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSett
   if env.task.primitive != 'pick_place':
     separation = 0.0
   return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings(),
-                    separation=float(separation))
+                    separation=float(separation), retry_radius=float(retry_radius))
 
 
 def reach_error(pos_before, pos_after, target_pos, active):

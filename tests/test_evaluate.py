@@ -69,6 +69,48 @@ def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
   assert sum(doc['failures'].values()) == int((~a['success']).sum())
 
 
+def test_tried_primitives_build_up_over_a_stall_streak_and_clear_on_progress():
+  b, m = 2, 3
+  tried = rollouts.empty_tried(b, m)
+  act = lambda v: np.tile(np.array([v, v + 0.1, 0.0, v + 0.2, v + 0.3, 0.0], np.float32), (b, 1))
+  for v in (1.0, 2.0, 3.0, 4.0):       # episode 0 stalls four times, episode 1 moves something each time
+    tried = rollouts.update_tried(tried, act(v), np.array([True, False]))
+  pick, place, mask = tried
+  assert mask.tolist() == [[True] * m, [False] * m]
+  np.testing.assert_allclose(pick[0, :, 0], [2.0, 3.0, 4.0])         # the oldest is dropped
+  np.testing.assert_allclose(place[0, :, 1], [2.3, 3.3, 4.3])
+  tried = rollouts.update_tried(tried, act(5.0), np.array([False, True]))
+  assert tried[2].tolist() == [[False] * m, [False, False, True]]
+  obs = np.zeros((2, 2, 4, 8, 3), np.uint8)
+  moved = obs.copy(); moved[0, 1, :2, :3] = 200                        # six pixels change in episode 0
+  np.testing.assert_array_equal(rollouts.stalled(obs, moved), [False, True])
+  faint = obs.copy(); faint[:, 0, :, :] = rollouts.STALL_LEVEL        # no channel moves by more than that
+  np.testing.assert_array_equal(rollouts.stalled(obs, faint), [True, True])
+
+
+def test_a_step_after_a_stall_is_retried_away_from_what_was_tried(setup):
+  """With decode_retry on, the untrained F stalls often: every step after a stalled one is a retry,
+  no other is, and a retried pick and place lie at least the radius from those of the stalled step
+  before it."""
+  env, models, params, _ = setup
+  radius = 0.05
+  loop = planner_lib.make_closed_loop(env, models, 'oracle_subgoal', separation=0.03, retry_radius=radius)
+  a, _ = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False,
+                               record_images=True)
+  obs, valid, retried, act = a['observations'], a['valid'], a['retried'], a['actions']
+  seen = 0
+  for i in range(2):
+    for t in range(1, int(valid[i].sum())):
+      stall = bool(rollouts.stalled(obs[i, t - 1:t], obs[i, t:t + 1])[0])
+      assert retried[i, t] == stall, (i, t)
+      if stall:
+        seen += 1
+        assert np.linalg.norm(act[i, t, :2] - act[i, t - 1, :2]) >= radius - 1e-6
+        assert np.linalg.norm(act[i, t, 3:5] - act[i, t - 1, 3:5]) >= radius - 1e-6
+  assert not retried[:, 0].any() and not retried[~valid].any()
+  assert seen, 'the untrained policy was expected to stall at least once'
+
+
 def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):
   from cotdiff_jax import eval as evallib
   from cotdiff_jax.eval import partial

@@ -353,6 +353,43 @@ def test_separated_decode_is_the_best_pair_far_enough_apart():
   np.testing.assert_array_equal(got[:, [0, 1, 3, 4]], plain[:, [0, 1, 3, 4]])
 
 
+def test_retry_decode_avoids_every_tried_pick_and_place():
+  """policy.decode with `avoid`: rows with tried primitives get the best pair (brute force over all cells)
+  whose pick and place each lie at least retry_radius from every tried pick / place, separation still
+  applying; rows with none, a radius of 0 or no avoid at all are decoded as before."""
+  bx, by = 6, 8
+  layout = {'x0': (0.0, 0.6, bx), 'x1': (0.0, 0.6, bx), 'y0': (-0.4, 0.4, by), 'y1': (-0.4, 0.4, by),
+            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
+  maps = jax.random.normal(jax.random.PRNGKey(3), (4, bx, by, 2)) * 2.0
+  logits = {'yaw0': jnp.zeros((4, 4)), 'yaw1': jnp.zeros((4, 4))}
+  logits.update(policy.pick_place_logits(maps, bx, by))
+  sep, radius = 0.15, 0.12
+  before = np.asarray(policy.decode(logits, layout, sep))
+  # Row 0 tried its own decoded primitive, row 1 two others, rows 2 and 3 nothing.
+  pick = np.zeros((4, 2, 2), np.float32); place = np.zeros((4, 2, 2), np.float32)
+  mask = np.zeros((4, 2), bool)
+  pick[0, 1], place[0, 1], mask[0, 1] = before[0, :2], before[0, 3:5], True
+  pick[1] = [[0.05, -0.35], [0.35, 0.05]]; place[1] = [[0.55, 0.35], [0.25, -0.15]]; mask[1] = True
+  avoid = (jnp.asarray(pick), jnp.asarray(place), jnp.asarray(mask))
+  got = np.asarray(policy.decode(logits, layout, sep, avoid, radius))
+  cx = 0.0 + (np.arange(bx) + 0.5) * 0.6 / bx
+  cy = -0.4 + (np.arange(by) + 0.5) * 0.8 / by
+  cells = np.stack(np.meshgrid(cx, cy, indexing='ij'), -1).reshape(-1, 2)
+  for b in (0, 1):
+    lp = [np.asarray(jax.nn.log_softmax(maps[b, ..., i].reshape(-1))) for i in range(2)]
+    score = lp[0][:, None] + lp[1][None, :]
+    far = np.linalg.norm(cells[:, None] - cells[None], axis=-1) >= sep
+    near = lambda tried: (np.linalg.norm(cells[:, None] - tried[mask[b]][None], axis=-1) < radius).any(-1)
+    ok = far & ~near(pick[b])[:, None] & ~near(place[b])[None, :]
+    i, j = np.unravel_index(np.argmax(np.where(ok, score, -np.inf)), score.shape)
+    np.testing.assert_allclose(got[b, [0, 1]], cells[i], atol=1e-6)
+    np.testing.assert_allclose(got[b, [3, 4]], cells[j], atol=1e-6)
+  assert np.linalg.norm(got[0, :2] - before[0, :2]) >= radius
+  np.testing.assert_array_equal(got[2:], before[2:])
+  np.testing.assert_array_equal(np.asarray(policy.decode(logits, layout, sep, avoid, 0.0)), before)
+  np.testing.assert_array_equal(np.asarray(policy.decode(logits, layout, sep, None, radius)), before)
+
+
 def test_image_grid_tokens_are_local_and_padding_free():
   """prompt.image_grid: each grid token pools only its own cell of one view, padded image slots add
   nothing, and the scene's layout reaches the planner's and the baseline's prompt tokens."""

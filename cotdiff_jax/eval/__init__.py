@@ -194,7 +194,8 @@ def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress
     if not todo:
       continue
     env = _env(c, task)
-    loop = planner_lib.make_closed_loop(env, models, c.method, settings, separation=c.decode_separation)
+    loop = planner_lib.make_closed_loop(env, models, c.method, settings, separation=c.decode_separation,
+                                        retry_radius=c.decode_retry)
     for seed in todo:
       arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
                                          record_images=bool(records_dir and c.record_images) or (

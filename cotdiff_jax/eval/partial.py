@@ -29,6 +29,8 @@ def run_key(base: dict, planner: dict) -> dict:
          'benchmark_version': base.get('benchmark_version')}
   if base.get('decode_separation'):   # absent when off, so that files written before it still resume
     key['decode_separation'] = base['decode_separation']
+  if base.get('decode_retry'):        # likewise
+    key['decode_retry'] = base['decode_retry']
   return json.loads(json.dumps(key, default=float))
 
 

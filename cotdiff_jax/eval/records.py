@@ -3,7 +3,7 @@
 
     <dir>/<name>.npz    arrays with a leading episode axis (docs/evaluation.md lists every field)
     <dir>/<name>.json   {"format": FORMAT, "meta": {...}, "episodes": [{index, prompt, success,
-                        failure, failure_reason, steps, clipped_actions, refused_actions,
+                        failure, failure_reason, steps, clipped_actions, refused_actions, retried_actions,
                         reach_error_mean}, ...], "failures": {reason: count}}
 """
 from __future__ import annotations
@@ -60,6 +60,7 @@ def episode_summaries(arrays: dict) -> list[dict]:
         'steps': int(arrays['steps'][i]),
         'clipped_actions': int(arrays['clipped'][i].sum()),
         'refused_actions': int(arrays['refused'][i].sum()),
+        'retried_actions': int(arrays['retried'][i].sum()) if 'retried' in arrays else 0,
         'reach_error_mean': _finite_or_none(reach.mean()) if reach.size else None,
     })
   return out

@@ -24,6 +24,11 @@ from envs.tabletop import env as envlib
 
 SPLIT = 'eval'
 _PLAN_SALT = 0x5EED
+# A step "changed nothing" (a stall) when at most STALL_PIXELS pixels, over all views, moved by more than
+# STALL_LEVEL in some channel: a block pushed 5 mm shifts about 20 pixels at 64 x 128, settling none.
+STALL_LEVEL = 16
+STALL_PIXELS = 4
+RETRY_MEMORY = 4   # tried primitives remembered per stall streak (the retry avoids all of them)
 
 
 def eval_keys(task: str, level: str, seed: int, start: int, count: int):
@@ -32,6 +37,31 @@ def eval_keys(task: str, level: str, seed: int, start: int, count: int):
 
 def _step_keys(keys, t):
   return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, _PLAN_SALT), t))(keys)
+
+
+def stalled(obs_before, obs_after) -> np.ndarray:
+  """bool [B]: the step left every view as it was (u8 [B, V, H, W, 3] each)."""
+  diff = np.abs(obs_after.astype(np.int16) - obs_before.astype(np.int16)).max(-1) > STALL_LEVEL
+  return diff.reshape(diff.shape[0], -1).sum(-1) <= STALL_PIXELS
+
+
+def empty_tried(b: int, memory: int = RETRY_MEMORY):
+  """No primitive tried yet: (pick_xy f32 [B, M, 2], place_xy f32 [B, M, 2], mask bool [B, M])."""
+  return (np.zeros((b, memory, 2), np.float32), np.zeros((b, memory, 2), np.float32),
+          np.zeros((b, memory), bool))
+
+
+def update_tried(tried, action, stall):
+  """The tried primitives after a step: a stalled step's (pick, place) xy join them (the oldest dropped
+  once M are kept); a step that changed the scene forgets them all, since the next decode sees new
+  observations."""
+  pick, place, mask = tried
+  push = lambda old, new: np.concatenate([old[:, 1:], new[:, None]], 1)
+  s = stall[:, None]
+  pick = np.where(s[..., None], push(pick, action[:, 0:2]), 0.0).astype(np.float32)
+  place = np.where(s[..., None], push(place, action[:, 3:5]), 0.0).astype(np.float32)
+  mask = np.where(s, push(mask, np.ones(stall.shape, bool)), False)
+  return pick, place, mask
 
 
 def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = True, timing=None):
@@ -43,7 +73,8 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
   kp = env.num_pickable
   active = np.asarray(states.spec.active[:, :kp])
   obs = [np.asarray(x0)]
-  subgoals, actions, valid, clipped, refused, reach = [], [], [], [], [], []
+  subgoals, actions, valid, clipped, refused, reach, retried = [], [], [], [], [], [], []
+  tried = empty_tried(keys.shape[0])
   positions = [np.asarray(loop.obj_pos(states))]
   t0 = time.perf_counter()
   context = loop.prepare(params, states, x0)
@@ -57,7 +88,8 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       break
     pos_before = loop.obj_pos(states)
     t0 = time.perf_counter()
-    plan = loop.plan(params, states, x0, _step_keys(keys, t), context)
+    plan = loop.plan(params, states, x0, _step_keys(keys, t), context,
+                     avoid=tuple(map(jnp.asarray, tried)) if loop.retry_radius > 0 else None)
     jax.block_until_ready(plan['action'])
     if timing is not None:
       timing.setdefault('plan_seconds', []).append(time.perf_counter() - t0)
@@ -68,6 +100,9 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
     positions.append(np.asarray(pos_after))
     live = ~done
     valid.append(live)
+    retried.append(tried[2].any(-1) & live & (loop.retry_radius > 0))
+    if loop.retry_radius > 0:
+      tried = update_tried(tried, np.asarray(plan['action']), stalled(obs[-1], np.asarray(states.obs['rgb'])))
     actions.append(np.where(live[:, None], np.asarray(plan['action']), 0.0))
     subgoals.append(np.asarray(plan['subgoal']))
     clipped.append(np.asarray(states.info['clipped']) & live)
@@ -88,6 +123,7 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       'actions': np.concatenate([stack(actions, (6,), np.float32), np.zeros((b, pad, 6), np.float32)], 1),
       'clipped': np.concatenate([stack(clipped, (), bool), np.zeros((b, pad), bool)], 1),
       'refused': np.concatenate([stack(refused, (), bool), np.zeros((b, pad), bool)], 1),
+      'retried': np.concatenate([stack(retried, (), bool), np.zeros((b, pad), bool)], 1),
       'reach_error': np.concatenate([stack(reach, (), np.float32), np.full((b, pad), np.nan, np.float32)],
                                     1).astype(np.float32),
       'success': np.asarray(states.info['success']),

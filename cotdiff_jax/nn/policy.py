@@ -224,7 +224,7 @@ SEPARATION_CANDIDATES = 64
 SEPARATION_MAX_TURN = math.radians(15.0)
 
 
-def decode(logits, layout, separation: float = 0.0):
+def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: float = 0.0):
   """logits dict -> action f32 [B, 6] (bin centres, action key order).
 
   separation 0: each coordinate's own argmax. separation > 0 (m; heads with joint maps, 'xy_maps'):
@@ -233,18 +233,41 @@ def decode(logits, layout, separation: float = 0.0):
   where the decoded turn is SEPARATION_MAX_TURN or more (a rotation in place) xy stay per coordinate. Why: with
   a source and a target that look alike, F's two maps can both peak on one of them and the closed loop
   repeats that no-op until the step limit (docs/training.md, session 14). Yaws stay per coordinate.
+
+  avoid (retry after a stall; heads with joint maps): (pick_xy f32 [B, M, 2], place_xy f32 [B, M, 2],
+  mask bool [B, M]), the primitives already tried since the scene last changed. A row with any entry is
+  decoded as the best pair whose pick (push start) is at least `retry_radius` from every tried pick and
+  whose place (push end) is that far from every tried place, separation still applying where it does.
+  Why: every oracle-subgoal failure on pick_in_order_then_restore and all but two on
+  sweep_without_exceeding went through a primitive that changed nothing, which the deterministic loop
+  then repeated to the step limit (docs/training.md, session 15). Rows without entries are unchanged.
   """
   cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
-  if separation > 0 and 'xy_maps' in logits:
-    unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
-    for k, v in _separated_pick_place(logits['xy_maps'], layout, separation).items():
-      cols[k] = jnp.where(unturned, v, cols[k])
+  maps = logits.get('xy_maps')
+  unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
+  base = dict(cols)
+  if separation > 0 and maps is not None:
+    for k, v in _separated_pick_place(maps, layout, separation).items():
+      cols[k] = jnp.where(unturned, v, base[k])
+  if avoid is not None and retry_radius > 0 and maps is not None:
+    pick_xy, place_xy, mask = avoid
+    chex.assert_equal_shape_prefix((pick_xy, place_xy, mask), 2)
+    retrying = mask.any(-1)
+    # A rotation in place keeps its pick and place together (no separation), as without a retry.
+    apart = _separated_pick_place(maps, layout, separation, avoid, retry_radius)
+    together = _separated_pick_place(maps, layout, 0.0, avoid, retry_radius)
+    for k in ('x0', 'y0', 'x1', 'y1'):
+      retry = jnp.where(unturned, apart[k], together[k]) if separation > 0 else together[k]
+      cols[k] = jnp.where(retrying, retry, cols[k])
   return jnp.stack([cols[k] for k in ACTION_KEYS], -1)
 
 
-def _separated_pick_place(maps, layout, separation: float, k: int = SEPARATION_CANDIDATES):
+def _separated_pick_place(maps, layout, separation: float, avoid=None, retry_radius: float = 0.0,
+                          k: int = SEPARATION_CANDIDATES):
   """{'x0', 'y0', 'x1', 'y1'} of the best (pick, place) pair of cells at least `separation` apart,
-  among each map's top-k cells; the best pair of all when none is that far apart."""
+  among each map's top-k cells; the best pair of all when none is that far apart. With `avoid`
+  (decode's), pairs whose pick or place lies within retry_radius of a tried one are dropped first,
+  unless that drops every pair."""
   b, bx, by, _ = maps.shape
   logp = jax.nn.log_softmax(maps.reshape(b, bx * by, 2).astype(jnp.float32), axis=1)
   k = min(k, bx * by)
@@ -255,8 +278,14 @@ def _separated_pick_place(maps, layout, separation: float, k: int = SEPARATION_C
     cells.append((score, xy))
   (sp, p), (sq, q) = cells
   pair = sp[:, :, None] + sq[:, None, :]
+  if avoid is not None:
+    pick_xy, place_xy, mask = avoid
+    near = lambda c, tried: ((jnp.linalg.norm(c[:, :, None] - tried[:, None], axis=-1) < retry_radius)
+                             & mask[:, None]).any(-1)                     # [B, k]
+    fresh = ~near(p, pick_xy)[:, :, None] & ~near(q, place_xy)[:, None, :]
+    pair = jnp.where(fresh.any((1, 2))[:, None, None] & ~fresh, -jnp.inf, pair)
   far = jnp.linalg.norm(p[:, :, None] - q[:, None, :], axis=-1) >= separation
-  pair = jnp.where(far.any((1, 2))[:, None, None] & ~far, -jnp.inf, pair)
+  pair = jnp.where((far & (pair > -jnp.inf)).any((1, 2))[:, None, None] & ~far, -jnp.inf, pair)
   best = jnp.argmax(pair.reshape(b, -1), -1)
   ip, iq = best // k, best % k
   rows = jnp.arange(b)

@@ -64,6 +64,10 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # pick-place is never demonstrated; policy.decode says why). 0 = each coordinate's own argmax, as every
   # number published before session 14 (docs/training.md) was decoded.
   c.decode_separation = 0.03
+  # m: after a step that changed no pixel of any view (a stall), decode the best primitive whose pick and
+  # place each lie at least this far from every one tried since the scene last changed (policy.decode);
+  # 0 = off, as every number published before session 15 (docs/training.md) was decoded.
+  c.decode_retry = 0.0
   return c
 
 
@@ -115,6 +119,8 @@ def validate(c) -> None:
           'alignment module, which only cotdiff runs')
   if not 0 <= c.decode_separation <= 0.2:
     bad('decode_separation', c.decode_separation, '[0, 0.2] m (0 = per-coordinate argmax)')
+  if not 0 <= c.decode_retry <= 0.2:
+    bad('decode_retry', c.decode_retry, '[0, 0.2] m (0 = no retry after a stall)')
   if not 0 <= c.planner.gate_dilate <= 4:
     bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
   envcfg.validate_env_config(c.env)
