@@ -109,6 +109,11 @@ def test_a_step_after_a_stall_is_retried_away_from_what_was_tried(setup):
         assert np.linalg.norm(act[i, t, 3:5] - act[i, t - 1, 3:5]) >= radius - 1e-6
   assert not retried[:, 0].any() and not retried[~valid].any()
   assert seen, 'the untrained policy was expected to stall at least once'
+  c = eval_configs.get_config('tiny')
+  for bad in (-0.01, 0.5):
+    c.decode_retry = bad
+    with pytest.raises(ValueError, match=r'decode_retry=.*\[0, 0.2\]'):
+      eval_configs.validate(c)
 
 
 def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):

@@ -66,8 +66,9 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.decode_separation = 0.03
   # m: after a step that changed no pixel of any view (a stall), decode the best primitive whose pick and
   # place each lie at least this far from every one tried since the scene last changed (policy.decode);
-  # 0 = off, as every number published before session 15 (docs/training.md) was decoded.
-  c.decode_retry = 0.0
+  # 0 = off, as every number published before session 15 (docs/training.md) was decoded. Chosen on eval
+  # seed 3, which no table reports: 274 of 300 oracle-subgoal episodes against 269 without.
+  c.decode_retry = 0.03
   return c
 
 
