@@ -245,10 +245,9 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
   cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
   maps = logits.get('xy_maps')
   unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
-  base = dict(cols)
   if separation > 0 and maps is not None:
     for k, v in _separated_pick_place(maps, layout, separation).items():
-      cols[k] = jnp.where(unturned, v, base[k])
+      cols[k] = jnp.where(unturned, v, cols[k])
   if avoid is not None and retry_radius > 0 and maps is not None:
     pick_xy, place_xy, mask = avoid
     chex.assert_equal_shape_prefix((pick_xy, place_xy, mask), 2)
