@@ -319,23 +319,28 @@ def test_patch_pointer_scores_the_pixels_under_each_token():
   assert int(jnp.argmax(logits['x1'][0])) == 5 and int(jnp.argmax(logits['y1'][0])) == 9
 
 
+def _small_decode_grid():
+  """A 6 x 8 bin layout and its cell centres (row-major), small enough to brute-force every pair."""
+  bx, by = 6, 8
+  layout = {'x0': (0.0, 0.6, bx), 'x1': (0.0, 0.6, bx), 'y0': (-0.4, 0.4, by), 'y1': (-0.4, 0.4, by),
+            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
+  cx = 0.0 + (np.arange(bx) + 0.5) * 0.6 / bx
+  cy = -0.4 + (np.arange(by) + 0.5) * 0.8 / by
+  return bx, by, layout, cx, cy, np.stack(np.meshgrid(cx, cy, indexing='ij'), -1).reshape(-1, 2)
+
+
 def test_separated_decode_is_the_best_pair_far_enough_apart():
   """policy.decode with a separation: the (pick, place) cell pair of highest joint log-probability among
   pairs at least that far apart, checked against every pair of cells by brute force (the maps are small
   enough that the top-k candidates are all cells); both maps peaking on one cell give a pick-place
   that is not a no-op; separation 0 is the per-coordinate argmax."""
-  bx, by = 6, 8
-  layout = {'x0': (0.0, 0.6, bx), 'x1': (0.0, 0.6, bx), 'y0': (-0.4, 0.4, by), 'y1': (-0.4, 0.4, by),
-            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
+  bx, by, layout, cx, cy, cells = _small_decode_grid()
   maps = jax.random.normal(jax.random.PRNGKey(0), (5, bx, by, 2)) * 2.0
   maps = maps.at[0, 2, 3, :].set(9.0)                      # episode 0: both maps peak on one cell
   logits = {'yaw0': jnp.zeros((5, 4)), 'yaw1': jnp.zeros((5, 4))}
   logits.update(policy.pick_place_logits(maps, bx, by))   # bins = pixels: its xy_maps are `maps`
   sep = 0.25
   got = np.asarray(policy.decode(logits, layout, sep))
-  cx = 0.0 + (np.arange(bx) + 0.5) * 0.6 / bx
-  cy = -0.4 + (np.arange(by) + 0.5) * 0.8 / by
-  cells = np.stack(np.meshgrid(cx, cy, indexing='ij'), -1).reshape(-1, 2)
   for b in range(5):
     lp = [np.asarray(jax.nn.log_softmax(maps[b, ..., i].reshape(-1))) for i in range(2)]
     score = lp[0][:, None] + lp[1][None, :]
@@ -357,9 +362,7 @@ def test_retry_decode_avoids_every_tried_pick_and_place():
   """policy.decode with `avoid`: rows with tried primitives get the best pair (brute force over all cells)
   whose pick and place each lie at least retry_radius from every tried pick / place, separation still
   applying; rows with none, a radius of 0 or no avoid at all are decoded as before."""
-  bx, by = 6, 8
-  layout = {'x0': (0.0, 0.6, bx), 'x1': (0.0, 0.6, bx), 'y0': (-0.4, 0.4, by), 'y1': (-0.4, 0.4, by),
-            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
+  bx, by, layout, cx, cy, cells = _small_decode_grid()
   maps = jax.random.normal(jax.random.PRNGKey(3), (4, bx, by, 2)) * 2.0
   logits = {'yaw0': jnp.zeros((4, 4)), 'yaw1': jnp.zeros((4, 4))}
   logits.update(policy.pick_place_logits(maps, bx, by))
@@ -372,9 +375,6 @@ def test_retry_decode_avoids_every_tried_pick_and_place():
   pick[1] = [[0.05, -0.35], [0.35, 0.05]]; place[1] = [[0.55, 0.35], [0.25, -0.15]]; mask[1] = True
   avoid = (jnp.asarray(pick), jnp.asarray(place), jnp.asarray(mask))
   got = np.asarray(policy.decode(logits, layout, sep, avoid, radius))
-  cx = 0.0 + (np.arange(bx) + 0.5) * 0.6 / bx
-  cy = -0.4 + (np.arange(by) + 0.5) * 0.8 / by
-  cells = np.stack(np.meshgrid(cx, cy, indexing='ij'), -1).reshape(-1, 2)
   for b in (0, 1):
     lp = [np.asarray(jax.nn.log_softmax(maps[b, ..., i].reshape(-1))) for i in range(2)]
     score = lp[0][:, None] + lp[1][None, :]

@@ -100,10 +100,11 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
     positions.append(np.asarray(pos_after))
     live = ~done
     valid.append(live)
-    retried.append(tried[2].any(-1) & live & (loop.retry_radius > 0))
+    action, frame = np.asarray(plan['action']), np.asarray(states.obs['rgb'])
+    retried.append(tried[2].any(-1) & live)   # stays empty, so False, when the retry is off
     if loop.retry_radius > 0:
-      tried = update_tried(tried, np.asarray(plan['action']), stalled(obs[-1], np.asarray(states.obs['rgb'])))
-    actions.append(np.where(live[:, None], np.asarray(plan['action']), 0.0))
+      tried = update_tried(tried, action, stalled(obs[-1], frame))
+    actions.append(np.where(live[:, None], action, 0.0))
     subgoals.append(np.asarray(plan['subgoal']))
     clipped.append(np.asarray(states.info['clipped']) & live)
     refused.append(np.asarray(states.info['refused']) & live)
@@ -112,7 +113,7 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       reach.append(np.where(live, np.asarray(err), np.nan))
     else:
       reach.append(np.full(live.shape, np.nan, np.float32))
-    obs.append(np.asarray(states.obs['rgb']))
+    obs.append(frame)
   b = keys.shape[0]
   n = len(valid)
   pad = T - n

@@ -254,10 +254,9 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
     retrying = mask.any(-1)
     # A rotation in place keeps its pick and place together (no separation), as without a retry.
     apart = _separated_pick_place(maps, layout, separation, avoid, retry_radius)
-    together = _separated_pick_place(maps, layout, 0.0, avoid, retry_radius)
+    together = _separated_pick_place(maps, layout, 0.0, avoid, retry_radius) if separation > 0 else apart
     for k in ('x0', 'y0', 'x1', 'y1'):
-      retry = jnp.where(unturned, apart[k], together[k]) if separation > 0 else together[k]
-      cols[k] = jnp.where(retrying, retry, cols[k])
+      cols[k] = jnp.where(retrying, jnp.where(unturned, apart[k], together[k]), cols[k])
   return jnp.stack([cols[k] for k in ACTION_KEYS], -1)
 
 

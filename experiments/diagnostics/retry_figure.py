@@ -10,19 +10,19 @@ place (push end, ring). Results: docs/training.md, session 15.
 from __future__ import annotations
 
 import sys
+import types
 
 import numpy as np
 
-from envs.tabletop import assets
+from envs.tabletop import render
 
 SCALE = 4
 RED, GREEN = (230, 40, 40), (40, 200, 60)
 
 
 def top_pixel(xy, h: int, w: int):
-  """World (x, y) -> (col, row) of the top view, scaled; rows run along x, columns along y."""
-  r = (xy[0] - assets.WORKSPACE_X[0]) * h / (assets.WORKSPACE_X[1] - assets.WORKSPACE_X[0]) - 0.5
-  c = (xy[1] - assets.WORKSPACE_Y[0]) * w / (assets.WORKSPACE_Y[1] - assets.WORKSPACE_Y[0]) - 0.5
+  """World (x, y) -> cv2's (col, row) in the SCALE-times enlarged top view."""
+  r, c = np.asarray(render.xy_to_top_pixel(xy, types.SimpleNamespace(height=h, width=w)))
   return int(round((c + 0.5) * SCALE - 0.5)), int(round((r + 0.5) * SCALE - 0.5))
 
 
