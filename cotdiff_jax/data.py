@@ -12,6 +12,7 @@ A transition batch is what every training stage consumes:
   bank_images u8 [B, S, V, H, W, 3], bank_mask bool [B, S]   (S = the largest bank over the tasks mixed)
   sub_tokens / sub_img_ref / sub_mask [B, Ls]    privileged sub-prompt of step i
   action      f32 [B, 6]            oracle primitive i
+  push        bool [B]              the episode's task pushes (its action is a spatula push)
   yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
 
 Only successful oracle episodes are used, and only valid steps. Everything is jittable so that on the
@@ -63,9 +64,13 @@ def pad_steps(chains: dict, n: int) -> dict:
   return out
 
 
-def concat_chains(parts: list[dict]) -> dict:
+def concat_chains(parts: list[dict], push=None) -> dict:
   """Mix chains of several tasks: pad banks, step axes and the moved-object slots (families have
-  different slot counts), then concatenate the episodes."""
+  different slot counts), then concatenate the episodes. push: one bool per part, whether its task's
+  primitive is a push (the chains' 'push' [E]); None = no part pushes."""
+  push = [False] * len(parts) if push is None else list(push)
+  if len(push) != len(parts):
+    raise ValueError(f'push has {len(push)} flags for {len(parts)} parts')
   size = max(p['bank_images'].shape[1] for p in parts)
   n = max(p['actions'].shape[1] for p in parts)
   parts = [pad_steps(pad_bank({k: p[k] for k in CHAIN_FIELDS}, size), n) for p in parts]
@@ -78,6 +83,7 @@ def concat_chains(parts: list[dict]) -> dict:
       for p in parts]
   out = {k: xp.concatenate([p[k] for p in parts], 0) for k in CHAIN_FIELDS if k != 'shape'}
   out['step_symmetry'] = xp.concatenate(sym, 0)
+  out['push'] = xp.concatenate([xp.full((p['actions'].shape[0],), bool(f)) for p, f in zip(parts, push)], 0)
   return out
 
 
@@ -110,6 +116,7 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
       'sub_tokens': chains['sub_tokens'][e, i], 'sub_img_ref': chains['sub_img_ref'][e, i],
       'sub_mask': chains['sub_mask'][e, i],
       'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i],
+      'push': chains['push'][e] if 'push' in chains else jnp.zeros(e.shape, bool),
   }
 
 

@@ -19,6 +19,7 @@ Policy and baseline (separate trees):
     models.policy_apply(params['policy'], obs, subgoal) -> logits dict
     models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
     models.decode(logits) -> f32 [B, 6];  models.policy_loss(logits, action, symmetry_order, weight)
+    models.push_target(head) -> 'spatula' | 'block' (what pick / place mean on push tasks)
 
 Arrays: x0, xi, obs, subgoal, cond_frame: [B, V, H, W, 3], u8 (normalised inside) or float in [-1, 1];
 x_t f32 [B, V, H, W, 3]; t i32 [B] in [0, T); direction i32 [B] (0 forward, 1 backward);
@@ -271,8 +272,15 @@ class Models:
     return self.abstract.apply({'params': params}, obs, prompt.tokens, prompt.img_ref, prompt.mask,
                                prompt.bank_images, prompt.bank_mask)
 
-  def decode(self, logits, separation: float = 0.0, avoid=None, retry_radius: float = 0.0):
-    return policy.decode(logits, self.layout, separation, avoid, retry_radius)
+  def decode(self, logits, separation: float = 0.0, avoid=None, retry_radius: float = 0.0,
+             push: str | None = None):
+    return policy.decode(logits, self.layout, separation, avoid, retry_radius, push)
+
+  def push_target(self, head: str) -> str:
+    """What head ('policy' or 'abstract') was trained to output on push tasks: 'block' (the pushed
+    block's centre before and after, policy.push_to_block_frame) or 'spatula' (the env's action), which
+    configs saved before the key existed mean."""
+    return self.cfg[head].get('push_target', 'spatula')
 
   def policy_loss(self, logits, action, symmetry_order, weight=None):
     return policy.policy_loss(logits, action, symmetry_order, self.layout, weight)

@@ -156,8 +156,8 @@ class ClosedLoop:
   models: Any
   method: str
   settings: PlannerSettings
-  separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax;
-                               # make_closed_loop sets 0 for push tasks)
+  separation: float = 0.0      # m: policy.decode's pick-place separation (0 = per-coordinate argmax)
+  push_travel: float = 0.0     # m: on push tasks, the least travel of the pushed block (policy.decode)
   retry_radius: float = 0.0    # m: policy.decode's retry after a stall (0 = off; run_batch keeps the
                                # tried primitives, `avoid`)
 
@@ -215,7 +215,9 @@ class ClosedLoop:
     out = self._act(params, states, x0, keys, sim.obs['rgb'], None, avoid)
     return dict(out, target_pos=self.obj_pos(sim), oracle_action=oracle_action, has_target=True)
 
-  def _decode(self, logits, avoid):
+  def _decode(self, logits, avoid, head: str):
+    if self.env.task.primitive == 'push':
+      return self.models.decode(logits, self.push_travel, avoid, self.retry_radius, self.models.push_target(head))
     return self.models.decode(logits, self.separation, avoid, self.retry_radius)
 
   def _act_fn(self, params, states, x0, keys, subgoal, context, avoid=None):
@@ -224,7 +226,8 @@ class ClosedLoop:
     b = obs.shape[0]
     target = jnp.zeros((b, env.num_pickable, 3), jnp.float32)
     if method == 'abstract':
-      action = self._decode(m.abstract_apply(params['abstract'], obs, episode_prompt(states)), avoid)
+      logits = m.abstract_apply(params['abstract'], obs, episode_prompt(states))
+      action = self._decode(logits, avoid, 'abstract')
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
       if method == 'susie_subprompt':
@@ -238,12 +241,13 @@ class ClosedLoop:
                            use_align=(method == 'cotdiff'),
                            context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
-    action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid)
+    action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid, 'policy')
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
 
 
 def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None,
-                     separation: float = 0.0, retry_radius: float = 0.0) -> ClosedLoop:
+                     separation: float = 0.0, retry_radius: float = 0.0,
+                     push_travel: float = 0.0) -> ClosedLoop:
   if method not in METHODS:
     raise ValueError(f'method must be one of {METHODS}, got {method!r}')
   c, e = models.cfg, env.cfg
@@ -253,12 +257,9 @@ def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSett
   if tuple(c.views) != tuple(e.views):
     raise ValueError(f'model views {tuple(c.views)} differ from the env views {tuple(e.views)}: the view '
                      'restriction must apply to planner and policy alike')
-  # Pick-place only: a push's start and end are not two looks of one place, and on the sweep tasks
-  # the per-coordinate argmax did as well (docs/training.md, session 14).
-  if env.task.primitive != 'pick_place':
-    separation = 0.0
   return ClosedLoop(env=env, models=models, method=method, settings=settings or PlannerSettings(),
-                    separation=float(separation), retry_radius=float(retry_radius))
+                    separation=float(separation), retry_radius=float(retry_radius),
+                    push_travel=float(push_travel))
 
 
 def reach_error(pos_before, pos_after, target_pos, active):

@@ -38,6 +38,24 @@ def test_concat_chains_pads_slots_steps_and_banks():
   np.testing.assert_array_equal(out['step_symmetry'][:2, :3], sym)
 
 
+def test_push_flags_follow_each_part_into_the_batch():
+  """concat_chains' per-part push flags become one flag per episode, and sample_transitions hands each
+  transition its episode's flag (block-frame push targets depend on it)."""
+  import jax
+  a, b = _chain(2, 3, 4, 5, seed=1), _chain(3, 3, 4, 5, seed=2)
+  out = datalib.concat_chains([a, b], push=[False, True])
+  np.testing.assert_array_equal(out['push'], [False, False, True, True, True])
+  assert not datalib.concat_chains([a, b])['push'].any()
+  with pytest.raises(ValueError, match='2 parts'):
+    datalib.concat_chains([a, b], push=[True])
+  batch = datalib.sample_transitions(datalib.to_device(out), jax.random.PRNGKey(0), 64)
+  pushed = np.asarray(batch['push'])
+  # Episodes of b (the pushing part) are told apart by their actions, which a's never equal.
+  from_b = (np.asarray(batch['action'])[:, None] == b['actions'].reshape(-1, 6)[None]).all(-1).any(-1)
+  np.testing.assert_array_equal(pushed, from_b)
+  assert 0 < pushed.sum() < 64
+
+
 def test_concat_chains_refuses_nothing_it_cannot_pad():
   a = _chain(1, 3, 4, 5)
   with pytest.raises(ValueError):

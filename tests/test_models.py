@@ -390,6 +390,82 @@ def test_retry_decode_avoids_every_tried_pick_and_place():
   np.testing.assert_array_equal(np.asarray(policy.decode(logits, layout, sep, None, radius)), before)
 
 
+def test_push_block_frame_inverts_the_oracles_push_and_decodes_back():
+  """push_to_block_frame turns the oracle's push (constraints.push_action) into the block's centre before
+  and after, push_from_block_frame turns it back; a head trained in the block frame decodes its cells
+  into the env's push, and the retry compares tried pushes with its cells in that frame."""
+  from envs.tabletop.tasks import constraints
+  rng = np.random.default_rng(0)
+  block = rng.uniform([0.55, -0.3], [0.72, 0.3], (32, 2)).astype(np.float32)
+  goal = rng.uniform([0.35, -0.1], [0.47, 0.1], (32, 2)).astype(np.float32)
+  goal[0] = block[0] + [-0.01, 0.0]                      # a 1 cm nudge
+  act = jax.vmap(constraints.push_action)(jnp.asarray(block), jnp.asarray(goal))
+  frame = np.asarray(policy.push_to_block_frame(act))
+  np.testing.assert_allclose(frame[:, 0:2], block, atol=1e-6)
+  np.testing.assert_allclose(frame[:, 3:5], goal, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(policy.push_from_block_frame(jnp.asarray(frame))), act, atol=1e-6)
+  assert np.linalg.norm(act[0, 3:5] - act[0, :2]) > 0.05   # the nudge's plate travels past the block
+
+  bx, by, layout, cx, cy, cells = _small_decode_grid()
+  maps = jnp.full((2, bx, by, 2), -5.0).at[:, 4, 2, 0].set(5.0).at[:, 1, 2, 1].set(5.0)
+  maps = maps.at[:, 1, 6, 1].set(4.0)                    # the place map's second choice
+  logits = {'yaw0': jnp.zeros((2, 4)), 'yaw1': jnp.zeros((2, 4))}
+  logits.update(policy.pick_place_logits(maps, bx, by))
+  cellwise = np.asarray(policy.decode(logits, layout))
+  np.testing.assert_allclose(cellwise[0, [0, 1, 3, 4]], [cx[4], cy[2], cx[1], cy[2]], atol=1e-6)
+  got = np.asarray(policy.decode(logits, layout, push='block'))
+  np.testing.assert_allclose(got, np.asarray(policy.push_from_block_frame(jnp.asarray(cellwise))), atol=1e-6)
+  # Row 0 has tried the decoded push (as the env saw it): the retry moves its place to the second choice,
+  # which it would not if the tried push (its place 3.5 cm beyond the cell) were compared in the env frame.
+  mask = np.array([[True], [False]])
+  avoid = (jnp.asarray(got[:, None, 0:2]), jnp.asarray(got[:, None, 3:5]), jnp.asarray(mask))
+  retry = np.asarray(policy.decode(logits, layout, 0.0, avoid, 0.03, push='block'))
+  back = np.asarray(policy.push_to_block_frame(jnp.asarray(retry)))
+  np.testing.assert_allclose(back[0, 3:5], [cx[1], cy[6]], atol=1e-6)
+  np.testing.assert_allclose(retry[1], got[1], atol=1e-6)
+  # A least block travel: the best pair of cells that far apart in the block frame, and 4.1 cm further
+  # apart in the env's (spatula) frame, where the plate's poses straddle the block's centres.
+  assert policy.push_cell_separation(0.0, 'spatula') == 0.0
+  np.testing.assert_allclose(policy.push_cell_separation(0.01, 'spatula'),
+                             0.01 + constraints.PUSH_END_BEYOND - constraints.PUSH_START_AHEAD)
+  with pytest.raises(ValueError, match='push must be'):
+    policy.push_cell_separation(0.01, 'plate')
+  near = {**logits, **policy.pick_place_logits(maps.at[:, 3, 2, 1].set(6.0), bx, by)}   # place 1 cell away
+  for frame, travel in (('block', 0.15), ('spatula', 0.15 - 0.041)):
+    out = np.asarray(policy.decode(near, layout, travel, push=frame))
+    cells_out = np.asarray(policy.push_to_block_frame(jnp.asarray(out))) if frame == 'block' else out
+    sep = policy.push_cell_separation(travel, frame)
+    want = policy._separated_pick_place(near['xy_maps'], layout, sep)
+    np.testing.assert_allclose(cells_out[:, [0, 1, 3, 4]], np.stack([want[k] for k in ('x0', 'y0', 'x1', 'y1')], -1),
+                               atol=1e-6)
+    assert (np.linalg.norm(cells_out[:, :2] - cells_out[:, 3:5], axis=-1) >= sep - 1e-6).all()
+
+
+def test_policy_loss_trains_push_episodes_on_block_frame_targets():
+  """With push_target 'block' the policy stage's loss sees push transitions' actions in the block frame
+  and the others' as they are; with 'spatula' every action as it is."""
+  from cotdiff_jax.train import stages
+  c = tiny_cfg()
+  m = models_lib.make_models(c)
+  p = random_params(m, jax.random.PRNGKey(0))['policy']
+  rng = np.random.default_rng(1)
+  frames = jnp.asarray(rng.integers(0, 255, (2, len(c.views), c.height, c.width, 3), np.uint8))
+  action = jnp.asarray([[0.6, 0.1, 0.0, 0.4, 0.0, 0.0]] * 2, jnp.float32)
+  batch = {'xi': frames, 'xnext': frames[::-1], 'action': action, 'yaw_symmetry': jnp.zeros((2,), jnp.int32),
+           'push': jnp.asarray([True, False])}
+  logits = m.policy_apply(p, batch['xi'], batch['xnext'])
+  want = jnp.stack([policy.push_to_block_frame(action[0]), action[1]])
+  for target, expect in (('block', want), ('spatula', action)):
+    c.policy.push_target = target
+    loss, _ = stages.make_policy_loss(models_lib.make_models(c))(p, batch, None)
+    ref, _ = m.policy_loss(logits, expect, batch['yaw_symmetry'])
+    np.testing.assert_allclose(float(loss), float(ref), rtol=1e-5)
+  assert not np.allclose(np.asarray(want), np.asarray(action))
+  c.policy.push_target = 'plate'
+  with pytest.raises(ValueError, match='policy.push_target'):
+    validate_model_config(c)
+
+
 def test_image_grid_tokens_are_local_and_padding_free():
   """prompt.image_grid: each grid token pools only its own cell of one view, padded image slots add
   nothing, and the scene's layout reaches the planner's and the baseline's prompt tokens."""

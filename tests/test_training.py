@@ -222,6 +222,13 @@ def test_init_from_a_release_continues_its_weights_and_counts_its_steps(tmp_path
   manifest_path.write_text(json.dumps(manifest))
   _, _, notes = loop.init_stage_params(c, 'policy', models, model_cfg, meta)
   assert notes['init_from_benchmark_version'] == '0.2.0'
+  # A spatula-frame release in another compute dtype continues with block-frame push targets (and says so).
+  manifest['model_config']['policy'].pop('push_target')
+  manifest['model_config']['dtype'] = 'bfloat16' if model_cfg.dtype != 'bfloat16' else 'float32'
+  manifest_path.write_text(json.dumps(manifest))
+  assert models.push_target('policy') == 'block'
+  _, _, notes = loop.init_stage_params(c, 'policy', models, model_cfg, meta)
+  assert notes['init_from_push_target'] == 'spatula'
   manifest['env_config']['placement_tries'] += 1
   manifest_path.write_text(json.dumps(manifest))
   with pytest.raises(ValueError, match='env_config.placement_tries'):

@@ -195,7 +195,7 @@ def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress
       continue
     env = _env(c, task)
     loop = planner_lib.make_closed_loop(env, models, c.method, settings, separation=c.decode_separation,
-                                        retry_radius=c.decode_retry)
+                                        retry_radius=c.decode_retry, push_travel=c.decode_push_travel)
     for seed in todo:
       arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
                                          record_images=bool(records_dir and c.record_images) or (

@@ -29,8 +29,9 @@ def run_key(base: dict, planner: dict) -> dict:
          'benchmark_version': base.get('benchmark_version')}
   if base.get('decode_separation'):   # absent when off, so that files written before it still resume
     key['decode_separation'] = base['decode_separation']
-  if base.get('decode_retry'):        # likewise
-    key['decode_retry'] = base['decode_retry']
+  for k in ('decode_retry', 'decode_push_travel'):   # likewise
+    if base.get(k):
+      key[k] = base[k]
   return json.loads(json.dumps(key, default=float))
 
 

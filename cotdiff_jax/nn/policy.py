@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from cotdiff_jax.nn import layers, prompt as prompt_lib, vision
+from envs.tabletop.tasks import constraints
 
 ACTION_KEYS = ('x0', 'y0', 'yaw0', 'x1', 'y1', 'yaw1')
 MAX_SYMMETRY = 6  # assets.SYMMETRY_ORDER.max(); orders above it are treated as this
@@ -216,6 +217,36 @@ def policy_loss(logits, action, symmetry_order, layout, weight=None):
   return total, metrics
 
 
+def _push_direction(d):
+  n = jnp.linalg.norm(d, axis=-1, keepdims=True)
+  # A zero-length push has no direction; the env's oracle pushes towards -x (constraints._unit) then.
+  return jnp.where(n > 1e-6, d / jnp.maximum(n, 1e-6), jnp.array([-1.0, 0.0], d.dtype))
+
+
+def push_to_block_frame(action):
+  """f32 [..., 6] push actions (spatula pose0 -> pose1) -> the block's centre at the start and at the
+  goal of the push (constraints.push_action inverted; yaws kept).
+
+  Why: the env aims the plate PUSH_END_BEYOND (3.5 cm) past the goal, so a spatula-frame place map must
+  peak on empty table beyond where the subgoal shows the block, and a follow-up nudge of 1 cm must be
+  a push of 4.1 cm; F's nudges came out 0.8 to 4.2 cm long and moved nothing (docs/training.md,
+  session 15). In the block frame a push's start and end are where the block is in the observation and
+  in the subgoal, as a pick-place's pick and place are.
+  """
+  u = _push_direction(action[..., 3:5] - action[..., 0:2])
+  start = action[..., 0:2] - constraints.PUSH_START_AHEAD * u
+  end = action[..., 3:5] - constraints.PUSH_END_BEYOND * u
+  return jnp.concatenate([start, action[..., 2:3], end, action[..., 5:6]], -1)
+
+
+def push_from_block_frame(action):
+  """The inverse of push_to_block_frame: block centres -> the env's push action."""
+  u = _push_direction(action[..., 3:5] - action[..., 0:2])
+  pose0 = action[..., 0:2] + constraints.PUSH_START_AHEAD * u
+  pose1 = action[..., 3:5] + constraints.PUSH_END_BEYOND * u
+  return jnp.concatenate([pose0, action[..., 2:3], pose1, action[..., 5:6]], -1)
+
+
 # Candidate cells per map that separated decoding pairs up (the maps are peaked: F's top cell holds
 # 10-90% of the mass on pick_in_order_then_restore).
 SEPARATION_CANDIDATES = 64
@@ -224,7 +255,23 @@ SEPARATION_CANDIDATES = 64
 SEPARATION_MAX_TURN = math.radians(15.0)
 
 
-def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: float = 0.0):
+# What a head's pick / place cells mean on a push task (model config policy / abstract push_target).
+PUSH_TARGETS = ('spatula', 'block')
+
+
+def push_cell_separation(travel: float, push: str) -> float:
+  """m between a push's start and end cells for the pushed block to travel `travel`: the env's plate
+  poses lie PUSH_END_BEYOND - PUSH_START_AHEAD (4.1 cm) further apart than the block's centres."""
+  if push not in PUSH_TARGETS:
+    raise ValueError(f'push must be one of {PUSH_TARGETS}, got {push!r}')
+  if travel <= 0:
+    return 0.0
+  extra = constraints.PUSH_END_BEYOND - constraints.PUSH_START_AHEAD if push == 'spatula' else 0.0
+  return float(travel + extra)
+
+
+def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: float = 0.0,
+           push: str | None = None):
   """logits dict -> action f32 [B, 6] (bin centres, action key order).
 
   separation 0: each coordinate's own argmax. separation > 0 (m; heads with joint maps, 'xy_maps'):
@@ -234,6 +281,13 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
   a source and a target that look alike, F's two maps can both peak on one of them and the closed loop
   repeats that no-op until the step limit (docs/training.md, session 14). Yaws stay per coordinate.
 
+  push: None for a pick-place task; on a push task the frame the head was trained in ('spatula': the
+  env's plate poses, 'block': the pushed block's centres, push_to_block_frame). Then `separation` is the
+  least distance the pushed block must travel (push_cell_separation turns it into cells), since the
+  oracle never pushes a block by less than a few centimetres and F's too-short pushes move nothing
+  (docs/training.md, sessions 15 and 16); yaws, which a push ignores, turn nothing. Block-frame cells are
+  decoded into the env's push, and `avoid`'s tried pushes (env actions) are compared in that frame.
+
   avoid (retry after a stall; heads with joint maps): (pick_xy f32 [B, M, 2], place_xy f32 [B, M, 2],
   mask bool [B, M]), the primitives already tried since the scene last changed. A row with any entry is
   decoded as the best pair whose pick (push start) is at least `retry_radius` from every tried pick and
@@ -242,9 +296,25 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
   sweep_without_exceeding went through a primitive that changed nothing, which the deterministic loop
   then repeated to the step limit (docs/training.md, session 15). Rows without entries are unchanged.
   """
+  if push is None:
+    return _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule=True)
+  block = push == 'block'
+  separation = push_cell_separation(separation, push)
+  if block and avoid is not None:
+    pick_xy, place_xy, mask = avoid
+    tried = push_to_block_frame(jnp.concatenate([pick_xy, jnp.zeros_like(pick_xy[..., :1]), place_xy,
+                                                 jnp.zeros_like(place_xy[..., :1])], -1))
+    avoid = (tried[..., 0:2], tried[..., 3:5], mask)
+  action = _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule=False)
+  return push_from_block_frame(action) if block else action
+
+
+def _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule: bool):
   cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
   maps = logits.get('xy_maps')
   unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
+  if not turn_rule:
+    unturned = jnp.ones_like(unturned)
   if separation > 0 and maps is not None:
     for k, v in _separated_pick_place(maps, layout, separation).items():
       cols[k] = jnp.where(unturned, v, cols[k])

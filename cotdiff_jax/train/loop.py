@@ -75,7 +75,8 @@ def resolve_stage1_dir(c) -> str | None:
 
 # What the weights that start a continued run (train config init_from) must share with it. The env
 # config is compared without its benchmark version: weights trained on an older version may go on
-# training on the current one (the notes record the version they came from).
+# training on the current one (the notes record the version they came from); the model config without
+# the fields of _without_free_model_fields.
 INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config', 'policy_head', 'train_config.diffusion.variant')
 
 
@@ -83,6 +84,18 @@ def _env_without_version(meta: dict) -> dict:
   env = dict(meta.get('env_config') or {})
   env.pop('version', None)
   return dict(meta, env_config=env)
+
+
+def _without_free_model_fields(meta: dict) -> dict:
+  """meta without the model fields a continued run may change, since the weights' shapes do not depend
+  on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU) and the heads' push_target (what
+  the push targets mean: a spatula-frame release may go on with block-frame targets)."""
+  model = {k: (dict(v) if isinstance(v, dict) else v) for k, v in (meta.get('model_config') or {}).items()}
+  model.pop('dtype', None)
+  for head in ('policy', 'abstract'):
+    if isinstance(model.get(head), dict):
+      model[head].pop('push_target', None)
+  return dict(meta, model_config=model)
 
 
 def load_init_from(c, params, meta: dict):
@@ -93,7 +106,8 @@ def load_init_from(c, params, meta: dict):
   want = dict(meta)
   if old.get('train_config') is None:
     want = {k: v for k, v in want.items() if k != 'train_config'}
-  checkpoint.check_compatible(_env_without_version(old), _env_without_version(want), INIT_FROM_FIELDS)
+  checkpoint.check_compatible(_without_free_model_fields(_env_without_version(old)),
+                              _without_free_model_fields(_env_without_version(want)), INIT_FROM_FIELDS)
   if jax.tree.structure(loaded) != jax.tree.structure(params):
     raise ValueError(f'init_from={c.init_from!r}: its parameter tree differs from this stage\'s')
   params = jax.tree.map(lambda fresh, w: jnp.asarray(w, fresh.dtype).reshape(fresh.shape), params, loaded)
@@ -103,6 +117,11 @@ def load_init_from(c, params, meta: dict):
   for k in ('stage1_ckpt', 'stage1_step'):
     if old.get(k) is not None:
       notes[k] = old[k]
+  head = want.get('policy_head')
+  if head in ('policy', 'abstract'):
+    target = lambda m: ((m.get('model_config') or {}).get(head) or {}).get('push_target', 'spatula')
+    if target(old) != target(want):
+      notes['init_from_push_target'] = target(old)
   old_version = (old.get('env_config') or {}).get('version')
   if old_version != (want.get('env_config') or {}).get('version'):
     notes['init_from_benchmark_version'] = old_version

@@ -59,12 +59,14 @@ class OnDeviceSource(_Source):
     from envs.tabletop import env as envlib
     self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
     self._rollout = rollout
-    self._fns, self._exe = {}, None
+    self._fns, self._exe, self._push = {}, None, []
     self.oracle_stats: dict[int, dict] = {}
     for t in self.tasks:
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
-      self._fns[t] = rollout.make_rollout_fn(envlib.make_env(t, level, cfg))
+      env = envlib.make_env(t, level, cfg)
+      self._fns[t] = rollout.make_rollout_fn(env)
+      self._push.append(env.task.primitive == 'push')
 
   def _executables(self, keys: dict) -> dict:
     """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
@@ -83,7 +85,7 @@ class OnDeviceSource(_Source):
     parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
     # Oracle outcomes of every episode generated, per refresh (a resumed run overwrites, not adds).
     self.oracle_stats[refresh] = {t: self._rollout.oracle_stats(p) for t, p in zip(self.tasks, parts)}
-    out = datalib.concat_chains(parts)
+    out = datalib.concat_chains(parts, self._push)
     if not bool(jnp.any(out['success'])):
       raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '
                          f'{self.episodes}; raise data.episodes_per_refresh')
@@ -94,7 +96,8 @@ class DatasetSource(_Source):
   def __init__(self, dirs, env_config, batch_size: int, seed: int):
     super().__init__(batch_size, seed)
     from envs import dataset
-    parts = []
+    from envs.tabletop.tasks import registry
+    parts, push = [], []
     for d in dirs:
       meta = dataset.open_meta(d)
       if meta['split'] != 'train':
@@ -103,7 +106,8 @@ class DatasetSource(_Source):
       want.task, want.level = meta['task'], meta['level']
       _, arrays = dataset.load(d, expect_env_config=want)
       parts.append(arrays)
-    self._all = datalib.to_device(datalib.concat_chains(parts))
+      push.append(registry.get_task(meta['task'], meta['level']).primitive == 'push')
+    self._all = datalib.to_device(datalib.concat_chains(parts, push))
 
   def chains(self, refresh: int) -> dict:
     return self._all

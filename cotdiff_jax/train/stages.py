@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from cotdiff_jax.diffusion import losses
 from cotdiff_jax.models import Prompt, pad_prompt
-from cotdiff_jax.nn import vision
+from cotdiff_jax.nn import policy, vision
 
 # The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them. 'image_grid'
 # exists only with model prompt.image_grid set.
@@ -150,8 +150,11 @@ def make_policy_loss(models, head: str = 'policy'):
     else:
       logits = models.abstract_apply(params, batch['xi'], Prompt.from_batch(batch))
     logits = jax.tree.map(lambda x: x.astype(jnp.float32), logits)
-    loss, m = models.policy_loss(logits, batch['action'], batch['yaw_symmetry'])
-    err = jnp.abs(models.decode(logits) - batch['action'])
+    action = batch['action']
+    if models.push_target(head) == 'block':
+      action = jnp.where(batch['push'][:, None], policy.push_to_block_frame(action), action)
+    loss, m = models.policy_loss(logits, action, batch['yaw_symmetry'])
+    err = jnp.abs(models.decode(logits) - action)   # in the frame trained on
     aux = dict(m)
     aux.update(pos_err=jnp.mean(err[:, jnp.array([0, 1, 3, 4])]))
     return loss, aux

@@ -69,6 +69,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # 0 = off, as every number published before session 15 (docs/training.md) was decoded. Chosen on eval
   # seed 3, which no table reports: 274 of 300 oracle-subgoal episodes against 269 without.
   c.decode_retry = 0.03
+  # m: on push tasks, the least distance a decoded push moves its block (policy.decode): F's pushes that
+  # stop short of the block move nothing, and the oracle's always move it. 0 = each coordinate's own
+  # argmax, as every push before session 16 (docs/training.md) was decoded. Chosen on eval seed 3,
+  # which no table reports: 188 of 200 sweep episodes against 179 without.
+  c.decode_push_travel = 0.005
   return c
 
 
@@ -122,6 +127,8 @@ def validate(c) -> None:
     bad('decode_separation', c.decode_separation, '[0, 0.2] m (0 = per-coordinate argmax)')
   if not 0 <= c.decode_retry <= 0.2:
     bad('decode_retry', c.decode_retry, '[0, 0.2] m (0 = no retry after a stall)')
+  if not 0 <= c.decode_push_travel <= 0.1:
+    bad('decode_push_travel', c.decode_push_travel, '[0, 0.1] m (0 = per-coordinate argmax on push tasks)')
   if not 0 <= c.planner.gate_dilate <= 4:
     bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
   envcfg.validate_env_config(c.env)

@@ -60,11 +60,16 @@ def _base() -> ml_collections.ConfigDict:
       conv_widths=(32, 64, 64, 64), conv_out=16, hidden=256, bins_x=64, bins_y=128, bins_yaw=36,
       # Dilations 1, 2, 4, 8 see 31 x 31 pixels, more than an object at 64x128: with three plain convs
       # (7 x 7) pick and place collapsed onto one spot on textured bases (docs/training.md, session 8).
-      heatmap_width=32, heatmap_dilations=(1, 2, 4, 8)))
+      heatmap_width=32, heatmap_dilations=(1, 2, 4, 8),
+      # Push tasks' pick / place targets: 'block' = the pushed block's centre before and after, which the
+      # observation and the subgoal show; 'spatula' = the env's plate poses (nn/policy.push_to_block_frame
+      # says why). An absent key (configs saved before it existed) means 'spatula'.
+      push_target='block'))
   # abstract.spatial: pick / place xy pointed at by the fused top-view patch tokens (nn/policy.PatchPointer)
   # rather than read from the readout token, which memorises positions (tiny A/B, docs/training.md,
   # session 9: 0.0% -> 3.5%). An absent key (configs saved before it existed) means False.
-  c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3, spatial=True))
+  c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3, spatial=True,
+                                              push_target='block'))
   return c
 
 
@@ -194,5 +199,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('policy.heatmap_dilations', dil, '1 to 8 integers in [1, 32], one 3x3 conv each')
   if pol.get('heatmap_width', 0) and 'top' not in views:
     bad('policy.heatmap_width', pol.heatmap_width, "0 unless 'top' is among the views")
+  from cotdiff_jax.nn.policy import PUSH_TARGETS
+  for head in ('policy', 'abstract'):
+    if c[head].get('push_target', 'spatula') not in PUSH_TARGETS:
+      bad(f'{head}.push_target', c[head].push_target, PUSH_TARGETS)
   if c.height % 2 ** len(pol.conv_widths) or c.width % 2 ** len(pol.conv_widths):
     bad('policy.conv_widths', tuple(pol.conv_widths), 'as many stride-2 convs as the image size allows')

@@ -199,16 +199,18 @@ def _unit(d):
   return jnp.where(n > 1e-6, d / jnp.maximum(n, 1e-6), jnp.array([-1.0, 0.0])), n
 
 
-def push_action(block_xy, goal_xy):
-  """f32 [6]: a push that moves a cube's centre from block_xy to goal_xy (straight line).
+# pose0 = block + PUSH_START_AHEAD * u and pose1 = goal + PUSH_END_BEYOND * u (u = unit push direction):
+# the plate face starts HALF_DIAG + PUSH_GAP behind the block (clear of it at any yaw) and stops half a
+# side short of the goal, so the block, flush against the face, ends centred on the goal.
+PUSH_START_AHEAD = assets.SPATULA['start_back'] - HALF_DIAG - PUSH_GAP
+PUSH_END_BEYOND = assets.SPATULA['stop_short'] - HALF
 
-  The plate face starts HALF_DIAG + PUSH_GAP behind the block (clear of it at any yaw) and stops
-  half a side short of the goal, so the block, flush against the face, ends centred on the goal.
-  """
-  sp = assets.SPATULA
+
+def push_action(block_xy, goal_xy):
+  """f32 [6]: a push that moves a cube's centre from block_xy to goal_xy (straight line)."""
   u, _ = _unit(goal_xy - block_xy)
-  pose0 = block_xy + (sp['start_back'] - HALF_DIAG - PUSH_GAP) * u
-  pose1 = goal_xy + (sp['stop_short'] - HALF) * u
+  pose0 = block_xy + PUSH_START_AHEAD * u
+  pose1 = goal_xy + PUSH_END_BEYOND * u
   z = jnp.zeros((1,), jnp.float32)
   return jnp.concatenate([pose0, z, pose1, z]).astype(jnp.float32)
 
