@@ -70,10 +70,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # seed 3, which no table reports: 274 of 300 oracle-subgoal episodes against 269 without.
   c.decode_retry = 0.03
   # m: on push tasks, the least distance a decoded push moves its block (policy.decode): F's pushes that
-  # stop short of the block move nothing, and the oracle's always move it. 0 = each coordinate's own
-  # argmax, as every push before session 16 (docs/training.md) was decoded. Chosen on eval seed 3,
-  # which no table reports: 188 of 200 sweep episodes against 179 without.
-  c.decode_push_travel = 0.005
+  # stop short of the block move nothing, and the oracle's always move it. 0 = off (each coordinate's
+  # own argmax), the default: 0.005 won on eval seed 3 (188 of 200 sweep episodes against 179) but lost
+  # on seeds 0-2 (529 of 600 against 540), turning stalls into crossed and touched lines
+  # (docs/training.md, session 16).
+  c.decode_push_travel = 0.0
   return c
 
 
