@@ -217,7 +217,8 @@ class ClosedLoop:
 
   def _decode(self, logits, avoid, head: str):
     if self.env.task.primitive == 'push':
-      return self.models.decode(logits, self.push_travel, avoid, self.retry_radius, self.models.push_target(head))
+      return self.models.decode(logits, self.push_travel, avoid, self.retry_radius,
+                                self.models.push_target(head))
     return self.models.decode(logits, self.separation, avoid, self.retry_radius)
 
   def _act_fn(self, params, states, x0, keys, subgoal, context, avoid=None):

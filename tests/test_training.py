@@ -280,3 +280,12 @@ def test_train_all_exports_each_stage_before_the_next_one_runs(tmp_path, monkeyp
     train_all.run_pipeline(plan, src, export_dir=str(tmp_path / 'rel'), progress=False)
   params, manifest = release.load_release(str(tmp_path / 'rel' / 'policy'))
   assert manifest['steps'] == c.steps and not os.path.exists(tmp_path / 'rel' / 'abstract')
+
+
+def test_on_device_source_flags_the_push_tasks():
+  """Block-frame push targets need each transition's task primitive: the on-device source flags the
+  sweep tasks (spatula pushes) and no pick-place task."""
+  c = tiny()
+  src = source.OnDeviceSource(c.env, ('rearrange', 'sweep_without_exceeding', 'sweep_without_touching'), 'L1',
+                              episodes=2, refresh_every=0, seed=0, batch_size=4)
+  assert src.pushes == [False, True, True]

@@ -283,9 +283,9 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
 
   push: None for a pick-place task; on a push task the frame the head was trained in ('spatula': the
   env's plate poses, 'block': the pushed block's centres, push_to_block_frame). Then `separation` is the
-  least distance the pushed block must travel (push_cell_separation turns it into cells), since the
-  oracle never pushes a block by less than a few centimetres and F's too-short pushes move nothing
-  (docs/training.md, sessions 15 and 16); yaws, which a push ignores, turn nothing. Block-frame cells are
+  least distance the pushed block must travel (push_cell_separation turns it into cells), since F's
+  stalled pushes were shorter than any the oracle writes and moved nothing (docs/training.md, session
+  15; off by default, session 16); yaws, which a push ignores, turn nothing. Block-frame cells are
   decoded into the env's push, and `avoid`'s tried pushes (env actions) are compared in that frame.
 
   avoid (retry after a stall; heads with joint maps): (pick_xy f32 [B, M, 2], place_xy f32 [B, M, 2],

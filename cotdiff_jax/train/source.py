@@ -59,14 +59,15 @@ class OnDeviceSource(_Source):
     from envs.tabletop import env as envlib
     self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
     self._rollout = rollout
-    self._fns, self._exe, self._push = {}, None, []
+    self._fns, self._exe = {}, None
+    self.pushes = []   # per task: its primitive is a push (the batches' `push`)
     self.oracle_stats: dict[int, dict] = {}
     for t in self.tasks:
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
       env = envlib.make_env(t, level, cfg)
       self._fns[t] = rollout.make_rollout_fn(env)
-      self._push.append(env.task.primitive == 'push')
+      self.pushes.append(env.task.primitive == 'push')
 
   def _executables(self, keys: dict) -> dict:
     """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
@@ -85,7 +86,7 @@ class OnDeviceSource(_Source):
     parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
     # Oracle outcomes of every episode generated, per refresh (a resumed run overwrites, not adds).
     self.oracle_stats[refresh] = {t: self._rollout.oracle_stats(p) for t, p in zip(self.tasks, parts)}
-    out = datalib.concat_chains(parts, self._push)
+    out = datalib.concat_chains(parts, self.pushes)
     if not bool(jnp.any(out['success'])):
       raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '
                          f'{self.episodes}; raise data.episodes_per_refresh')
