@@ -280,7 +280,7 @@ class Models:
     """What head ('policy' or 'abstract') was trained to output on push tasks: 'block' (the pushed
     block's centre before and after, policy.push_to_block_frame) or 'spatula' (the env's action), which
     configs saved before the key existed mean."""
-    return self.cfg[head].get('push_target', 'spatula')
+    return policy.push_target_of(self.cfg[head])
 
   def policy_loss(self, logits, action, symmetry_order, weight=None):
     return policy.policy_loss(logits, action, symmetry_order, self.layout, weight)

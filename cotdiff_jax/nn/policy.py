@@ -217,12 +217,6 @@ def policy_loss(logits, action, symmetry_order, layout, weight=None):
   return total, metrics
 
 
-def _push_direction(d):
-  n = jnp.linalg.norm(d, axis=-1, keepdims=True)
-  # A zero-length push has no direction; the env's oracle pushes towards -x (constraints._unit) then.
-  return jnp.where(n > 1e-6, d / jnp.maximum(n, 1e-6), jnp.array([-1.0, 0.0], d.dtype))
-
-
 def push_to_block_frame(action):
   """f32 [..., 6] push actions (spatula pose0 -> pose1) -> the block's centre at the start and at the
   goal of the push (constraints.push_action inverted; yaws kept).
@@ -233,7 +227,7 @@ def push_to_block_frame(action):
   session 15). In the block frame a push's start and end are where the block is in the observation and
   in the subgoal, as a pick-place's pick and place are.
   """
-  u = _push_direction(action[..., 3:5] - action[..., 0:2])
+  u, _ = constraints.unit_direction(action[..., 3:5] - action[..., 0:2])
   start = action[..., 0:2] - constraints.PUSH_START_AHEAD * u
   end = action[..., 3:5] - constraints.PUSH_END_BEYOND * u
   return jnp.concatenate([start, action[..., 2:3], end, action[..., 5:6]], -1)
@@ -241,7 +235,7 @@ def push_to_block_frame(action):
 
 def push_from_block_frame(action):
   """The inverse of push_to_block_frame: block centres -> the env's push action."""
-  u = _push_direction(action[..., 3:5] - action[..., 0:2])
+  u, _ = constraints.unit_direction(action[..., 3:5] - action[..., 0:2])
   pose0 = action[..., 0:2] + constraints.PUSH_START_AHEAD * u
   pose1 = action[..., 3:5] + constraints.PUSH_END_BEYOND * u
   return jnp.concatenate([pose0, action[..., 2:3], pose1, action[..., 5:6]], -1)
@@ -257,6 +251,12 @@ SEPARATION_MAX_TURN = math.radians(15.0)
 
 # What a head's pick / place cells mean on a push task (model config policy / abstract push_target).
 PUSH_TARGETS = ('spatula', 'block')
+
+
+def push_target_of(head_cfg) -> str:
+  """A head config's (or its saved dict's) push_target; configs saved before the key existed were
+  trained on the env's plate poses, 'spatula'."""
+  return head_cfg.get('push_target', 'spatula')
 
 
 def push_cell_separation(travel: float, push: str) -> float:

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cotdiff_jax import models as models_lib
+from cotdiff_jax.nn import policy
 from cotdiff_jax.train import checkpoint, guard, logging as logging_lib, optim, sharding, source as source_lib
 from cotdiff_jax.train import stages, state as state_lib
 from envs.tabletop import config as envcfg
@@ -119,7 +120,7 @@ def load_init_from(c, params, meta: dict):
       notes[k] = old[k]
   head = want.get('policy_head')
   if head in ('policy', 'abstract'):
-    target = lambda m: ((m.get('model_config') or {}).get(head) or {}).get('push_target', 'spatula')
+    target = lambda m: policy.push_target_of((m.get('model_config') or {}).get(head) or {})
     if target(old) != target(want):
       notes['init_from_push_target'] = target(old)
   old_version = (old.get('env_config') or {}).get('version')

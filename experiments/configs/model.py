@@ -199,9 +199,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('policy.heatmap_dilations', dil, '1 to 8 integers in [1, 32], one 3x3 conv each')
   if pol.get('heatmap_width', 0) and 'top' not in views:
     bad('policy.heatmap_width', pol.heatmap_width, "0 unless 'top' is among the views")
-  from cotdiff_jax.nn.policy import PUSH_TARGETS
+  from cotdiff_jax.nn.policy import PUSH_TARGETS, push_target_of
   for head in ('policy', 'abstract'):
-    if c[head].get('push_target', 'spatula') not in PUSH_TARGETS:
+    if push_target_of(c[head]) not in PUSH_TARGETS:
       bad(f'{head}.push_target', c[head].push_target, PUSH_TARGETS)
   if c.height % 2 ** len(pol.conv_widths) or c.width % 2 ** len(pol.conv_widths):
     bad('policy.conv_widths', tuple(pol.conv_widths), 'as many stride-2 convs as the image size allows')

@@ -194,9 +194,12 @@ def _place_group(key, region, active, tries: int):
 
 
 # ---- the spatula --------------------------------------------------------------------------------------
-def _unit(d):
-  n = jnp.linalg.norm(d)
-  return jnp.where(n > 1e-6, d / jnp.maximum(n, 1e-6), jnp.array([-1.0, 0.0])), n
+def unit_direction(d):
+  """(unit vectors f32 [..., 2], lengths [...]) of xy offsets d [..., 2]; a zero offset points to -x,
+  towards the rectangle (the blocks start at larger x)."""
+  n = jnp.linalg.norm(d, axis=-1)
+  u = jnp.where((n > 1e-6)[..., None], d / jnp.maximum(n, 1e-6)[..., None], jnp.array([-1.0, 0.0], d.dtype))
+  return u, n
 
 
 # pose0 = block + PUSH_START_AHEAD * u and pose1 = goal + PUSH_END_BEYOND * u (u = unit push direction):
@@ -208,7 +211,7 @@ PUSH_END_BEYOND = assets.SPATULA['stop_short'] - HALF
 
 def push_action(block_xy, goal_xy):
   """f32 [6]: a push that moves a cube's centre from block_xy to goal_xy (straight line)."""
-  u, _ = _unit(goal_xy - block_xy)
+  u, _ = unit_direction(goal_xy - block_xy)
   pose0 = block_xy + PUSH_START_AHEAD * u
   pose1 = goal_xy + PUSH_END_BEYOND * u
   z = jnp.zeros((1,), jnp.float32)
@@ -218,7 +221,7 @@ def push_action(block_xy, goal_xy):
 def _face_path(action):
   """(face start xy, unit direction, travel length) of the plate face for an action."""
   sp = assets.SPATULA
-  u, n = _unit(action[3:5] - action[:2])
+  u, n = unit_direction(action[3:5] - action[:2])
   return action[:2] - sp['start_back'] * u, u, jnp.maximum(n + sp['start_back'] - sp['stop_short'], 0.0)
 
 
@@ -268,7 +271,7 @@ def _box_dist(a, l, a0, a1, hl):
 
 def push_clearance(block_xy, goal_xy, pts, pts_on, plate: bool = True):
   """Smallest distance from the points to the push's swept areas (plate and block track)."""
-  u, length = _unit(goal_xy - block_xy)
+  u, length = unit_direction(goal_xy - block_xy)
   rel = pts - block_xy
   a, l = rel @ u, rel @ jnp.array([-u[1], u[0]])
   # The block's track as a capsule (a turning cube sweeps a disk of radius HALF_DIAG).
