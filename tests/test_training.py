@@ -215,6 +215,17 @@ def test_init_from_a_release_continues_its_weights_and_counts_its_steps(tmp_path
   prov = evallib._provenance({}, str(tmp_path / 'rel2'), meta2)
   assert prov['steps_before'] == 4 and prov['total_steps'] == 8
   assert prov['examples_seen'] == 8 * c.per_device_batch
+  # Counted in examples: a continued run at another batch adds its own, not its batch times all steps.
+  e = tiny(tmp_path / 'e2')
+  e.init_from, e.data.seed, e.per_device_batch = str(tmp_path / 'rel2'), 2, 2 * c.per_device_batch
+  third = loop.run_stage(e, 'policy', progress=False)
+  release.export(third.ckpt_dir, str(tmp_path / 'rel3'), dtype='float32')
+  _, meta3 = evallib.load_weights(str(tmp_path / 'rel3'))
+  prov = evallib._provenance({}, str(tmp_path / 'rel3'), meta3)
+  assert meta3['examples_before'] == 8 * c.per_device_batch and prov['total_steps'] == 12
+  assert prov['examples_seen'] == 8 * c.per_device_batch + 4 * e.per_device_batch
+  del meta3['examples_before']  # a continued run from before the count was recorded
+  assert evallib._provenance({}, str(tmp_path / 'rel3'), meta3)['examples_seen'] is None
   # Weights trained on an older benchmark version continue (and say so); another env config is refused.
   manifest_path = tmp_path / 'rel' / release.MANIFEST
   manifest = json.loads(manifest_path.read_text())

@@ -70,7 +70,7 @@ def _provenance(tree, directory, meta) -> dict:
   if not directory:
     return {'source': 'fresh', 'params': _count(tree)}
   keep = ('stage', 'step', 'git_commit', 'env_config_hash', 'saved_at', 'tasks', 'global_batch',
-          'policy_head', 'release_sha256', 'release_dtype', 'steps_before', 'init_from',
+          'policy_head', 'release_sha256', 'release_dtype', 'steps_before', 'examples_before', 'init_from',
           'init_from_benchmark_version')
   out = {'source': os.path.abspath(directory), 'params': _count(tree)}
   out.update({k: meta.get(k) for k in keep if k in meta})
@@ -82,7 +82,8 @@ def _provenance(tree, directory, meta) -> dict:
     out['train_seed'] = tc.get('seed')
     # A continued run (train config init_from) counts the steps of the weights it started from.
     out['total_steps'] = (meta.get('steps_before') or 0) + (meta.get('step') or 0)
-    out['examples_seen'] = out['total_steps'] * (meta.get('global_batch') or 0)
+    from cotdiff_jax.train import release
+    out['examples_seen'] = release.examples_seen_by(meta)
   return out
 
 

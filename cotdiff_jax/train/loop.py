@@ -115,6 +115,10 @@ def load_init_from(c, params, meta: dict):
   before = int(old.get('steps_before') or 0) + int(old.get('step') or 0)
   notes = dict(init_from=os.path.abspath(c.init_from), init_from_step=old.get('step'),
                init_from_sha256=old.get('release_sha256'), steps_before=before)
+  # Examples, not steps, say how much data the weights saw: the run continued may use another batch.
+  examples = release.examples_seen_by(old)
+  if examples is not None:
+    notes['examples_before'] = examples
   for k in ('stage1_ckpt', 'stage1_step'):
     if old.get(k) is not None:
       notes[k] = old[k]
@@ -189,7 +193,7 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
     for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before',
-              'init_from_benchmark_version'):
+              'examples_before', 'init_from_benchmark_version'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:

@@ -59,8 +59,21 @@ MANIFEST_FROM_META = {
     'stage': 'stage', 'config': 'train_config', 'model_config': 'model_config', 'env_config': 'env_config',
     'env_hash': 'env_config_hash', 'command': 'command', 'steps': 'step', 'commit': 'git_commit',
     'policy_head': 'policy_head', 'global_batch': 'global_batch', 'tasks': 'tasks', 'saved_at': 'saved_at',
-    'devices': 'devices', 'steps_before': 'steps_before', 'init_from': 'init_from',
+    'devices': 'devices', 'steps_before': 'steps_before', 'examples_before': 'examples_before',
+    'init_from': 'init_from',
     'init_from_benchmark_version': 'init_from_benchmark_version'}
+
+
+def examples_seen_by(meta: dict) -> int | None:
+  """Training examples behind a checkpoint's or release's weights, counting those of the weights it was
+  continued from; None where a continued run's earlier batches were not recorded."""
+  step, batch = meta.get('step'), meta.get('global_batch')
+  if step is None or batch is None:
+    return None
+  before = meta.get('examples_before')
+  if before is None and meta.get('steps_before'):
+    return None
+  return int(before or 0) + int(step) * int(batch)
 
 
 def export(ckpt_dir: str, out_dir: str, dtype: str = 'bfloat16', which: str = 'ema',
