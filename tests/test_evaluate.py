@@ -389,6 +389,37 @@ def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
   assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
+def test_report_keeps_the_hand_written_part_and_refuses_to_drop_unmarked_text(tmp_path):
+  import json as _json
+  from experiments import report
+  evals = tmp_path / 'evals'
+  evals.mkdir()
+
+  def write_eval(mean):
+    fam = {'overall': {'mean': mean, 'std': 0.0, 'wilson_low': mean - 0.1, 'wilson_high': mean + 0.1,
+                       'episodes': 10}}
+    (evals / 'e.json').write_text(_json.dumps({'method': 'oracle_subgoal', 'level': 'L1', 'views': ['top'],
+                                               'eval_seeds': [0], 'summary': {'families': fam}}))
+
+  out = tmp_path / 'results.md'
+  args = ['--evals', str(evals), '--out', str(out), '--fig_dir', str(tmp_path / 'img')]
+  write_eval(0.25)
+  assert report.main(args) == 0
+  first = out.read_text()
+  assert first.startswith('# Results') and report.GENERATED_MARKER in first and '25.0 ± 0.0 | [15.0, 35.0]' in first
+  hand = '# Results\n\nSession notes written by hand.\n\n'
+  out.write_text(hand + first[first.index(report.GENERATED_MARKER):])
+  write_eval(0.75)
+  assert report.main(args) == 0
+  second = out.read_text()
+  assert second.startswith(hand) and second.count('Session notes written by hand.') == 1
+  assert second.count(report.GENERATED_MARKER) == 1 and '75.0 ± 0.0' in second and '25.0 ± 0.0' not in second
+  # Without the marker the whole file would be lost: refused, untouched, unless --overwrite.
+  out.write_text('notes only\n')
+  assert report.main(args) == 1 and out.read_text() == 'notes only\n'
+  assert report.main(args + ['--overwrite']) == 0 and 'notes only' not in out.read_text()
+
+
 def test_chain_modes_differ_only_in_what_each_step_starts_from(small_planner):
   """A freshly initialised residual planner predicts no change (E's output conv starts at zero), so each
   subgoal is exactly its conditioning frame: the true x_k teacher-forced, x_0 again autoregressively.
