@@ -72,7 +72,8 @@ def main(argv):
           'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,
           'views': list(models.cfg.views), 'compute_dtype': models.cfg.dtype,
           'decode_separation': c.decode_separation, 'decode_retry': c.decode_retry,
-          'decode_push_travel': c.decode_push_travel,
+          'decode_push_travel': evallib.push_travel_for(c.decode_push_travel, models, c.method),
+          'decode_push_travel_auto': bool(c.decode_push_travel < 0),
           'models': {w: prov[w] for w in needed},
           'train_seeds': {w: {'seed': prov[w].get('train_seed'), 'data_seed': (prov[w].get('data') or {}).get('seed')}
                           if prov[w]['source'] != 'fresh' else 'n/a (fresh weights)' for w in needed},

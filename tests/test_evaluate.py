@@ -116,6 +116,30 @@ def test_a_step_after_a_stall_is_retried_away_from_what_was_tried(setup):
       eval_configs.validate(c)
 
 
+def test_auto_push_travel_follows_the_acting_heads_push_frame():
+  """decode_push_travel -1 (the default) gives the block frame's least travel and none for a head trained
+  on plate poses; the abstract method reads the abstract head's frame; an explicit value is kept."""
+  from cotdiff_jax import eval as evallib
+  from experiments.configs import model as model_configs
+  cfg = model_configs.model_config('tiny')
+  cfg.policy.push_target, cfg.abstract.push_target = 'block', 'spatula'
+  models = models_lib.make_models(cfg)
+  assert eval_configs.get_config('tiny').decode_push_travel == -1
+  assert evallib.push_travel_for(-1, models, 'oracle_subgoal') == evallib.AUTO_PUSH_TRAVEL['block'] > 0
+  assert evallib.push_travel_for(-1, models, 'cotdiff') == evallib.AUTO_PUSH_TRAVEL['block']
+  assert evallib.push_travel_for(-1, models, 'abstract') == evallib.AUTO_PUSH_TRAVEL['spatula'] == 0.0
+  assert evallib.push_travel_for(0.0, models, 'oracle_subgoal') == 0.0
+  assert evallib.push_travel_for(0.02, models, 'abstract') == 0.02
+  c = eval_configs.get_config('tiny')
+  for ok in (-1.0, 0.0, 0.1):
+    c.decode_push_travel = ok
+    eval_configs.validate(c)
+  for bad in (-0.5, 0.2):
+    c.decode_push_travel = bad
+    with pytest.raises(ValueError, match=r'decode_push_travel=.*-1 \(auto'):
+      eval_configs.validate(c)
+
+
 def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):
   from cotdiff_jax import eval as evallib
   from cotdiff_jax.eval import partial

@@ -34,6 +34,22 @@ def parse_tasks(spec: str):
   return tuple(dict.fromkeys(out))
 
 
+# m: the least block travel of a decoded push that --config.decode_push_travel=-1 ('auto', the default)
+# gives, by the frame the acting head was trained in. 'block': 1.2 cm, below the oracle's shortest push
+# (1.6 cm over 434 pushes of 192 train episodes) and above F's dithering pushes (106 of the 190 steps of
+# the block F's step-limit episodes on sweep_without_exceeding moved the block less); tuned on eval seeds
+# 3, 4, 5 (docs/training.md, session 18). 'spatula': off, since 0.5 cm lost on seeds 0-2 (session 16).
+AUTO_PUSH_TRAVEL = {'block': 0.012, 'spatula': 0.0}
+
+
+def push_travel_for(setting: float, models, method: str) -> float:
+  """The decode_push_travel a run uses: the setting itself when >= 0, else AUTO_PUSH_TRAVEL of the
+  frame of the head that acts (the abstract baseline's for 'abstract', F's for every other method)."""
+  if setting >= 0:
+    return float(setting)
+  return AUTO_PUSH_TRAVEL[models.push_target('abstract' if method == 'abstract' else 'policy')]
+
+
 def _ckpt_dir(c, which: str) -> str:
   """A stage checkpoint dir or a release dir (experiments.export); 'auto' looks in the workdir for
   <stage>/ckpt (a training run) and then <stage>/manifest.json (a folder of releases, e.g. releases/gpu)."""
@@ -196,7 +212,8 @@ def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress
       continue
     env = _env(c, task)
     loop = planner_lib.make_closed_loop(env, models, c.method, settings, separation=c.decode_separation,
-                                        retry_radius=c.decode_retry, push_travel=c.decode_push_travel)
+                                        retry_radius=c.decode_retry,
+                                        push_travel=push_travel_for(c.decode_push_travel, models, c.method))
     for seed in todo:
       arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
                                          record_images=bool(records_dir and c.record_images) or (

@@ -71,10 +71,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.decode_retry = 0.03
   # m: on push tasks, the least distance a decoded push moves its block (policy.decode): F's pushes that
   # stop short of the block move nothing, and the oracle's always move it. 0 = off (each coordinate's
-  # own argmax), the default: 0.005 won on eval seed 3 (188 of 200 sweep episodes against 179) but lost
-  # on seeds 0-2 (529 of 600 against 540), turning stalls into crossed and touched lines
-  # (docs/training.md, session 16).
-  c.decode_push_travel = 0.0
+  # own argmax). -1 = 'auto', the default: by the frame the acting head was trained in
+  # (cotdiff_jax.eval.AUTO_PUSH_TRAVEL): 0.012 for block-frame heads (session 18: oracle subgoals,
+  # constraints 95.7 against 93.0 on seeds 0-2), off for spatula-frame heads, where 0.005 lost on seeds
+  # 0-2 (529 of 600 against 540, session 16). docs/evaluation.md.
+  c.decode_push_travel = -1.0
   return c
 
 
@@ -128,8 +129,9 @@ def validate(c) -> None:
     bad('decode_separation', c.decode_separation, '[0, 0.2] m (0 = per-coordinate argmax)')
   if not 0 <= c.decode_retry <= 0.2:
     bad('decode_retry', c.decode_retry, '[0, 0.2] m (0 = no retry after a stall)')
-  if not 0 <= c.decode_push_travel <= 0.1:
-    bad('decode_push_travel', c.decode_push_travel, '[0, 0.1] m (0 = per-coordinate argmax on push tasks)')
+  if not (c.decode_push_travel == -1 or 0 <= c.decode_push_travel <= 0.1):
+    bad('decode_push_travel', c.decode_push_travel,
+        '-1 (auto: by the head\'s push frame) or [0, 0.1] m (0 = per-coordinate argmax on push tasks)')
   if not 0 <= c.planner.gate_dilate <= 4:
     bad('planner.gate_dilate', c.planner.gate_dilate, '[0, 4] patches')
   envcfg.validate_env_config(c.env)
