@@ -206,14 +206,14 @@ def evaluate(c, models, params, tasks, settings, records_dir: str = '', progress
     from cotdiff_jax.metrics import validate as metric_validate
     probe = metric_validate.load_metric_nets(c.metric_nets)   # checksummed and validated, or raises
   done = dict(done or {})
+  push_travel = push_travel_for(c.decode_push_travel, models, c.method)   # one per run, not per task
   for task in tasks:
     todo = [s for s in c.seeds if pair_key(task, s) not in done]
     if not todo:
       continue
     env = _env(c, task)
     loop = planner_lib.make_closed_loop(env, models, c.method, settings, separation=c.decode_separation,
-                                        retry_radius=c.decode_retry,
-                                        push_travel=push_travel_for(c.decode_push_travel, models, c.method))
+                                        retry_radius=c.decode_retry, push_travel=push_travel)
     for seed in todo:
       arrays, tm = rollouts.run_episodes(loop, params, task, c.level, int(seed), c.episodes, c.batch,
                                          record_images=bool(records_dir and c.record_images) or (
