@@ -78,24 +78,44 @@ def _pct(b: dict | None) -> str:
   return s
 
 
+def benchmark_of(e: dict) -> str:
+  """The benchmark version an evaluation ran on: its own record, else the one its weights' env hash
+  identifies (JSONs older than the field), else '?'."""
+  if e.get('benchmark_version'):
+    return e['benchmark_version']
+  from envs.tabletop.version import ENV_HASH_VERSIONS
+  found = {ENV_HASH_VERSIONS.get(m.get('env_config_hash')) for m in (e.get('models') or {}).values()}
+  return f'{found.pop()} (env hash)' if len(found) == 1 and None not in found else '?'
+
+
+def _version_sort_key(v) -> tuple:
+  """Newest benchmark version first; unrecorded versions last."""
+  try:
+    return tuple(-int(x) for x in str(v).split(' ')[0].split('.'))
+  except ValueError:
+    return (1,)
+
+
 def success_table(evals: list[dict], level: str) -> str:
   rows = [e for e in evals if e.get('level') == level]
   if not rows:
     return ''
-  head = ('| method | views | ' + ' | '.join(FAMILY_COLS) + ' | Wilson 95% (overall) | episodes | seeds '
+  head = ('| method | benchmark | views | ' + ' | '.join(FAMILY_COLS) + ' | Wilson 95% (overall) | episodes | seeds '
           '| params | train steps | clipped | reach err (m) |')
   lines = [head, '|' + '---|' * (head.count('|') - 1)]
-  for e in sorted(rows, key=lambda e: e['method']):
+  # Rows of one method on two benchmark versions are different rows (episodes differ), newest first.
+  for e in sorted(rows, key=lambda e: (e['method'], _version_sort_key(benchmark_of(e)))):
     fam = e['summary']['families']
     ov = fam.get('overall', {})
     models = e.get('models', {})
     # evaluate.py's provenance: per tree 'params', 'step', 'source' ('fresh' = untrained weights)
     params = sum(int(m.get('params', 0) or 0) for m in models.values())
-    steps = ', '.join(f"{w}: {m.get('step', 'fresh' if m.get('source') == 'fresh' else '?')}"
+    # total_steps: a continued run (train config init_from) counts the steps of the weights it began from
+    steps = ', '.join(f"{w}: {m.get('total_steps') or m.get('step', 'fresh' if m.get('source') == 'fresh' else '?')}"
                       for w, m in models.items()) or 'n/a'
     reach = ov.get('reach_error')
     lines.append(
-        f"| {e['method']} | {','.join(e.get('views', []))} | "
+        f"| {e['method']} | {benchmark_of(e)} | {','.join(e.get('views', []))} | "
         + ' | '.join(_pct(fam.get(f)) for f in FAMILY_COLS)
         + f" | [{100 * ov.get('wilson_low', 0):.1f}, {100 * ov.get('wilson_high', 1):.1f}]"
         f" | {ov.get('episodes', '?')} | {','.join(map(str, e.get('eval_seeds', [])))}"
@@ -103,7 +123,7 @@ def success_table(evals: list[dict], level: str) -> str:
         f" | {_fmt_float(reach)} |")
   if level == 'L1':
     for name, vals in PAPER_TABLE1.items():
-      lines.append(f'| {name} | - | ' + ' | '.join(f'{vals[f]:.1f}' for f in FAMILY_COLS)
+      lines.append(f'| {name} | - | - | ' + ' | '.join(f'{vals[f]:.1f}' for f in FAMILY_COLS)
                    + ' | - | - | - | - | - | - | - |')
   return '\n'.join(lines)
 
@@ -351,15 +371,22 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
   # Fig. 6: generalization bars (overall success per level, one colour per method).
   methods = sorted({e['method'] for e in evals})
   vals = np.full((len(LEVELS), len(methods)), np.nan)
-  for e in evals:
+  bar_version = {}
+  # One bar per (level, method): the row of the newest benchmark version (oldest first, so it wins).
+  for e in sorted(evals, key=lambda e: _version_sort_key(benchmark_of(e)), reverse=True):
     if e.get('level') in LEVELS:
       vals[LEVELS.index(e['level']), methods.index(e['method'])] = e['summary']['families']['overall']['mean']
+      bar_version[(e['level'], e['method'])] = benchmark_of(e)
   if np.isfinite(vals).any():
     p = os.path.join(fig_dir, 'fig6_generalization.png')
     render.write_png(p, bar_figure(list(LEVELS), methods, vals))
     legend = ', '.join(f'{m}: RGB{tuple(int(c) for c in PALETTE[i % len(PALETTE)])}' for i, m in enumerate(methods))
+    versions = '; '.join(f'{lv}: ' + ', '.join(f'{m} {bar_version[(lv, m)]}' for m in methods if (lv, m) in bar_version)
+                         for lv in LEVELS if any((lv, m) in bar_version for m in methods))
     md += ['## Generalization (Fig. 6)', '', f'![generalization]({rel(p)})', '',
-           f'Overall success (0-100 %, grid every 20 %) per level, left to right {", ".join(LEVELS)}; bars: {legend}.', '']
+           f'Overall success (0-100 %, grid every 20 %) per level, left to right {", ".join(LEVELS)}; bars: {legend}. '
+           f'Each bar is the newest benchmark version measured for it ({versions}); its episodes and seeds are in '
+           'the tables above.', '']
   # Fig. 4: subgoal chains beside ground truth.
   gen_methods = [m for m in methods if m not in ('abstract', 'oracle_subgoal')] or ['cotdiff']
   for m in gen_methods[:1]:
@@ -398,7 +425,7 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
            '(python -m experiments.train_metric_nets)._', '']
   md += ['## Sources', ''] + [f"- `{e['_file']}`: {e['method']} {e.get('level')} tasks {','.join(e.get('tasks', []))}, "
                               f"command `{e.get('command', '?')}`, commit {e.get('git_commit', '?')}, "
-                              f"benchmark {e.get('benchmark_version') or 'not recorded (see the commit)'}"
+                              f"benchmark {benchmark_of(e)}"
                               for e in evals]
   text = kept_preamble(out_md) + GENERATED_MARKER + '\n\n' + '\n'.join(md) + '\n'
   os.makedirs(os.path.dirname(os.path.abspath(out_md)), exist_ok=True)

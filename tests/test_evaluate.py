@@ -502,3 +502,79 @@ def test_policy_is_built_from_its_own_checkpoint_config(tmp_path):
   shapes = jax.eval_shape(models.init_policy, jax.random.PRNGKey(0))
   assert (jax.tree.structure(shapes) == jax.tree.structure(params['policy']) and
           all(a.shape == b.shape for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(params['policy']))))
+
+
+def _eval_doc(outcomes, **fields):
+  from cotdiff_jax.eval import tables
+  doc = {'method': 'oracle_subgoal', 'level': 'L1', 'benchmark_version': '0.3.0', 'split': 'eval', 'preset': 'gpu',
+         'eval_seeds': [0, 1], 'episodes_per_task_seed': 10, 'views': ['top', 'front'], 'planner': None,
+         'compute_dtype': 'float32', 'decode_separation': 0.03, 'decode_retry': 0.03, 'decode_push_travel': 0.0,
+         'models': {'policy': {'release_sha256': 'abc', 'step': 100, 'source': '/x'}},
+         'tasks': sorted({o['task'] for o in outcomes}), 'outcomes': outcomes,
+         'summary': tables.summarize(outcomes), 'failures': {'step_limit': 1}, 'git_commit': 'c1', 'command': 'x'}
+  doc.update(fields)
+  return doc
+
+
+def _outcome(task, seed, successes):
+  return {'task': task, 'seed': seed, 'episodes': 10, 'successes': successes, 'actions': 20, 'clipped': 1,
+          'reach_sum': 0.5, 'reach_count': 20}
+
+
+def test_merge_evals_recomputes_the_row_from_outcomes_and_refuses_what_is_not_one_row(tmp_path):
+  import json as _json
+  from cotdiff_jax.eval import tables
+  from experiments import merge_evals
+  pick = [_outcome('rearrange', s, 9 - s) for s in (0, 1)] + [_outcome('same_shape', s, 7 + s) for s in (0, 1)]
+  push = [_outcome('sweep_without_touching', s, 5 + 3 * s) for s in (0, 1)]
+  a, b = _eval_doc(pick), _eval_doc(push, git_commit='c2')
+  merged = merge_evals.merge([a, b], ['a.json', 'b.json'])
+  assert merged['summary'] == tables.summarize(pick + push)
+  fam = merged['summary']['families']
+  # overall per seed = mean of the three tasks' rates: seed 0 (0.9 + 0.7 + 0.5) / 3, seed 1 (0.8 + 0.8 + 0.8) / 3
+  np.testing.assert_allclose(fam['overall']['per_seed'], [0.7, 0.8])
+  assert fam['overall']['successes'] == 9 + 8 + 7 + 8 + 5 + 8 and fam['overall']['episodes'] == 60
+  assert merged['tasks'] == ['rearrange', 'same_shape', 'sweep_without_touching']
+  assert merged['failures'] == {'step_limit': 2} and merged['git_commit'] == 'c1+c2'
+  # Anything that changes what a success means refuses, naming the field.
+  for field, value in (('benchmark_version', '0.2.0'), ('eval_seeds', [0, 2]), ('level', 'L2')):
+    with pytest.raises(ValueError, match=field):
+      merge_evals.merge([a, _eval_doc(push, **{field: value})], ['a.json', 'b.json'])
+  other = _eval_doc(push, models={'policy': {'release_sha256': 'def', 'step': 100, 'source': '/x'}})
+  with pytest.raises(ValueError, match='other weights'):
+    merge_evals.merge([a, other], ['a.json', 'b.json'])
+  with pytest.raises(ValueError, match=r'same_shape, seed 1'):
+    merge_evals.merge([a, _eval_doc([_outcome('same_shape', 1, 3)])], ['a.json', 'b.json'])
+  # A decoding rule that acts on one file's tasks only may differ when allowed; both values are kept.
+  travel = _eval_doc(push, decode_push_travel=0.012)
+  with pytest.raises(ValueError, match='--allow decode_push_travel'):
+    merge_evals.merge([a, travel], ['a.json', 'b.json'])
+  merged = merge_evals.merge([a, travel], ['a.json', 'b.json'], allow=['decode_push_travel'])
+  assert merged['decode_push_travel'] == [0.0, 0.012]
+  assert [m['decode_push_travel'] for m in merged['merged_from']] == [0.0, 0.012]
+  with pytest.raises(ValueError, match='only'):
+    merge_evals.merge([a, travel], ['a.json', 'b.json'], allow=['level'])
+  # The command line writes what experiments.report reads as one row.
+  pa, pb, out = tmp_path / 'a.json', tmp_path / 'b.json', tmp_path / 'row.json'
+  pa.write_text(_json.dumps(a))
+  pb.write_text(_json.dumps(travel))
+  assert merge_evals.main([str(pa), str(pb), '--out', str(out)]) == 2 and not out.exists()
+  assert merge_evals.main([str(pa), str(pb), '--out', str(out), '--allow', 'decode_push_travel']) == 0
+  assert _json.loads(out.read_text())['summary']['families']['overall']['episodes'] == 60
+
+
+def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
+  import json as _json
+  from experiments import report
+  evals = tmp_path / 'evals'
+  evals.mkdir()
+  old = _eval_doc([_outcome('rearrange', 0, 2)], benchmark_version='0.2.0')
+  new = _eval_doc([_outcome('rearrange', 0, 9)])
+  (evals / 'old.json').write_text(_json.dumps(old))
+  (evals / 'new.json').write_text(_json.dumps(new))
+  out = tmp_path / 'results.md'
+  assert report.main(['--evals', str(evals), '--out', str(out), '--fig_dir', str(tmp_path / 'img')]) == 0
+  rows = [l for l in out.read_text().splitlines() if l.startswith('| oracle_subgoal |')]
+  assert [r.split(' | ')[1] for r in rows] == ['0.3.0', '0.2.0']          # newest first
+  assert '90.0' in rows[0] and '20.0' in rows[1]
+  assert 'L1: oracle_subgoal 0.3.0' in out.read_text()                  # the bar is the newest row's

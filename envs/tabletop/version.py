@@ -14,3 +14,9 @@ def _parse(v: str) -> tuple[int, ...]:
 def since(version: str, first: str) -> bool:
   """True when benchmark `version` has the change first made in version `first`."""
   return _parse(version) >= _parse(first)
+
+
+# Evaluation JSONs written before they recorded benchmark_version (commit acf3910) name only the env
+# config hash of their weights; these hashes identify the version those runs evaluated (the gpu-preset
+# env of releases/gpu_h100, docs/results.md). Used by experiments.report to label old rows.
+ENV_HASH_VERSIONS = {'454b005c9b3b44e3': '0.2.0'}

@@ -1,0 +1,128 @@
+"""One evaluation JSON from several that ran different tasks of the same row.
+
+  python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel]
+
+A row of the results tables is one method, level, benchmark version, eval seeds and weights over
+every task. When its tasks were evaluated in separate runs (the sweeps on one day, the pick-place
+tasks on another), this writes the JSON that experiments.report reads as one row: the (task, seed)
+outcomes are concatenated and the summary (per task, per family, overall, Wilson intervals) is
+recomputed from them exactly as experiments.evaluate computes it.
+
+Refused, with the differing field named: inputs that differ in anything that changes what a success
+means (see MUST_MATCH; the weights are compared by their release sha256 and step), or that share a
+(task, seed) pair. --allow FIELD accepts a difference in a decoding setting that the user knows does
+not act on the other file's tasks (e.g. decode_push_travel between pick-place tasks and pushes); the
+merged JSON keeps every input's value per task in `merged_from`, and the field itself becomes the list
+of distinct values.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+# What must be equal for outcomes of two runs to be one row.
+MUST_MATCH = ('method', 'level', 'benchmark_version', 'split', 'preset', 'eval_seeds',
+              'episodes_per_task_seed', 'views', 'planner', 'compute_dtype', 'decode_separation',
+              'decode_retry', 'decode_push_travel')
+# Fields a merge may let differ (--allow): decoding rules whose effect is confined to some tasks.
+ALLOWABLE = ('decode_separation', 'decode_retry', 'decode_push_travel')
+# Per-run facts that do not define the row; kept per input in merged_from.
+PER_RUN = ('git_commit', 'command', 'device', 'batch', 'episodes_per_second', 'plan_step_seconds', 'timing')
+
+
+def _weights_key(doc: dict) -> dict:
+  return {tree: (m.get('release_sha256'), m.get('step'), m.get('source') if m.get('source') == 'fresh' else None)
+          for tree, m in (doc.get('models') or {}).items()}
+
+
+def check_mergeable(docs: list[dict], names: list[str], allow=()) -> None:
+  bad_allow = sorted(set(allow) - set(ALLOWABLE))
+  if bad_allow:
+    raise ValueError(f'--allow {",".join(bad_allow)}: only {", ".join(ALLOWABLE)} may differ')
+  first = docs[0]
+  for doc, name in zip(docs[1:], names[1:]):
+    for k in MUST_MATCH:
+      if k not in allow and doc.get(k) != first.get(k):
+        raise ValueError(f'{name}: {k} is {doc.get(k)!r}, but {names[0]} has {first.get(k)!r}'
+                         + (f' (pass --allow {k} if it does not act on the other tasks)' if k in ALLOWABLE else ''))
+    if _weights_key(doc) != _weights_key(first):
+      raise ValueError(f'{name}: other weights than {names[0]} (release sha256 / step per tree: '
+                       f'{_weights_key(doc)} vs {_weights_key(first)})')
+  seen = {}
+  for doc, name in zip(docs, names):
+    for o in doc['outcomes']:
+      pair = (o['task'], int(o['seed']))
+      if pair in seen:
+        raise ValueError(f'{name}: (task {pair[0]}, seed {pair[1]}) is also in {seen[pair]}')
+      seen[pair] = name
+
+
+def merge(docs: list[dict], names: list[str], allow=()) -> dict:
+  from cotdiff_jax.eval import tables
+  from envs.tabletop import config as envcfg
+  for doc, name in zip(docs, names):
+    if 'outcomes' not in doc or 'method' not in doc:
+      raise ValueError(f'{name}: not an experiments.evaluate --json file (no outcomes / method)')
+  check_mergeable(docs, names, allow)
+  out = {k: v for k, v in docs[0].items() if k not in PER_RUN}
+  out['outcomes'] = [o for d in docs for o in d['outcomes']]
+  out['summary'] = tables.summarize(out['outcomes'])
+  out['tasks'] = sorted({t for d in docs for t in d['tasks']}, key=envcfg.TASKS.index)
+  failures = {}
+  for d in docs:
+    for k, v in (d.get('failures') or {}).items():
+      failures[k] = failures.get(k, 0) + int(v)
+  out['failures'] = failures
+  pair_devices = {}
+  for d in docs:
+    pair_devices.update(d.get('pair_devices') or {})
+  if pair_devices:
+    out['pair_devices'] = pair_devices
+  for k in allow:
+    values = []
+    for d in docs:
+      if d.get(k) not in values:
+        values.append(d.get(k))
+    out[k] = values if len(values) > 1 else values[0]
+  out['merged_from'] = [dict({k: d.get(k) for k in PER_RUN + tuple(allow) if k in d},
+                             file=os.path.basename(n), tasks=d['tasks']) for d, n in zip(docs, names)]
+  out['git_commit'] = '+'.join(dict.fromkeys(str(d.get('git_commit')) for d in docs))
+  out['command'] = ('python -m experiments.merge_evals ' + ' '.join(os.path.basename(n) for n in names)
+                    + ''.join(f' --allow {k}' for k in allow) + ' (each input\'s command: merged_from)')
+  return out
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument('inputs', nargs='+', help='experiments.evaluate --json files')
+  ap.add_argument('--out', required=True)
+  ap.add_argument('--allow', action='append', default=[], help=f'a field that may differ: {", ".join(ALLOWABLE)}')
+  args = ap.parse_args(argv)
+  if len(args.inputs) < 2:
+    print('give at least two evaluation JSONs to merge', file=sys.stderr)
+    return 2
+  if os.path.abspath(args.out) in {os.path.abspath(p) for p in args.inputs}:
+    print(f'--out {args.out} is one of the inputs; write the merged row to a new file', file=sys.stderr)
+    return 2
+  docs = []
+  for p in args.inputs:
+    with open(p) as f:
+      docs.append(json.load(f))
+  try:
+    merged = merge(docs, args.inputs, args.allow)
+  except ValueError as e:
+    print(f'merge_evals: {e}', file=sys.stderr)
+    return 2
+  from experiments import cli
+  cli.write_json(args.out, merged)
+  ov = merged['summary']['families']['overall']
+  print(f"wrote {args.out}: {merged['method']} {merged['level']}, {len(merged['tasks'])} tasks, "
+        f"overall {100 * ov['mean']:.1f} [{100 * ov['wilson_low']:.1f}, {100 * ov['wilson_high']:.1f}] "
+        f"over {ov['episodes']} episodes")
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
