@@ -103,10 +103,11 @@ class Planner(nn.Module):
                                            c.align.cross_depth, c.heads, dt)
     self.mask_head = mask_head.MaskHead(nv, patches, c.mask_head.hidden, dt)
     u = c.unet
-    # .get: configs saved before unet.spatial_align existed mean off.
+    # .get: configs saved before unet.spatial_align / attn_pos existed mean off.
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
                           u.frame_concat, u.stem, dt,
-                          align_grid=patches if u.get('spatial_align', False) else ())
+                          align_grid=patches if u.get('spatial_align', False) else (),
+                          attn_pos=bool(u.get('attn_pos', False)))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):

@@ -530,3 +530,43 @@ def test_spatial_align_lands_on_its_patch_and_drops_with_align():
   assert near > 5 * far, (near, far)
   drop_align = keep.at[:, 1].set(True)
   np.testing.assert_allclose(run(za, drop_align), run(cond.z_align, drop_align), atol=1e-6)
+
+
+def test_attention_position_tells_equal_pixels_apart_and_starts_inert():
+  """unet.attn_pos: attention alone is blind to where a token is (a uniform field stays uniform); with
+  the position code the same field comes out position-dependent, and the fresh (zero) projection
+  changes nothing, so the switch starts as the model without it."""
+  from cotdiff_jax.nn import layers, unet as unet_lib
+  code = np.asarray(layers.position_code_2d(4, 8))
+  assert code.shape == (32, 24) and np.unique(code.round(5), axis=0).shape[0] == 32
+  v, h, w, ch = 2, 4, 8, 16
+  x = jnp.ones((B * v, h, w, ch)) * jnp.linspace(-1, 1, ch)            # every pixel the same
+  ctx = jax.random.normal(jax.random.PRNGKey(1), (B, 5, 12))
+  cmask = jnp.ones((B, 5), bool)
+  plain = unet_lib.AttnBlock(heads=2, num_views=v)
+  posed = unet_lib.AttnBlock(heads=2, num_views=v, pos=True)
+  pp = plain.init(jax.random.PRNGKey(2), x, ctx, cmask)
+  qp = posed.init(jax.random.PRNGKey(2), x, ctx, cmask)
+  assert 'pos_in' in qp['params'] and 'pos_in' not in pp['params']
+  spread = lambda y: float(np.asarray(y).reshape(B, v, h * w, ch).std(axis=2).max())
+  assert spread(plain.apply(pp, x, ctx, cmask)) < 1e-5
+  shared = {'params': {k: qp['params'][k] for k in pp['params']}}
+  np.testing.assert_allclose(posed.apply(qp, x, ctx, cmask), plain.apply(shared, x, ctx, cmask), atol=1e-6)
+  trained = jax.tree.map(lambda a: a, qp)
+  trained['params']['pos_in']['kernel'] = 0.5 * jax.random.normal(jax.random.PRNGKey(3),
+                                                                   qp['params']['pos_in']['kernel'].shape)
+  assert spread(posed.apply(trained, x, ctx, cmask)) > 1e-2
+
+
+def test_attn_pos_planner_runs_and_validates():
+  c = tiny_cfg()
+  c.unet.attn_pos = True
+  validate_model_config(c)
+  m = models_lib.make_models(c)
+  pp = random_params(m, jax.random.PRNGKey(7))['planner']
+  assert any('pos_in' in '/'.join(map(str, k)) for k, _ in jax.tree_util.tree_flatten_with_path(pp)[0])
+  # The key absent (a config saved before it existed) means off: no position projection.
+  del c.unet['attn_pos']
+  validate_model_config(c)
+  off = random_params(models_lib.make_models(c), jax.random.PRNGKey(7))['planner']
+  assert not any('pos_in' in '/'.join(map(str, k)) for k, _ in jax.tree_util.tree_flatten_with_path(off)[0])

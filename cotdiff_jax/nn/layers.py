@@ -33,6 +33,18 @@ def sinusoidal_embedding(t, dim: int, max_period: float = 10000.0):
   return jnp.concatenate([jnp.cos(args), jnp.sin(args)], -1)
 
 
+def position_code_2d(h: int, w: int, freqs: int = 6):
+  """f32 [h*w, 4*freqs]: fixed Fourier features (sin, cos at 2^k pi, k < freqs) of each cell centre's
+  (row, col) scaled to [0, 1], row-major. The same code for any resolution of one image, so a cell of a
+  coarse level and the pixels under it get nearby codes."""
+  ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) / h
+  xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) / w
+  yy, xx = jnp.meshgrid(ys, xs, indexing='ij')
+  f = (2.0 ** jnp.arange(freqs, dtype=jnp.float32)) * math.pi
+  ang = jnp.concatenate([yy.reshape(-1, 1) * f, xx.reshape(-1, 1) * f], -1)
+  return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], -1)
+
+
 class Mlp(nn.Module):
   hidden: int
   out: int

@@ -23,6 +23,13 @@ alone cannot use that, since the UNet's queries carry no position. With the swit
 out on its patch grid, resized to each down level and added there (zero-initialised, so an untrained
 switch changes nothing): what S says changes at a patch lands on that patch. Dropping 'align' for
 guidance zeroes it (the SuSIE rows, which never see S, get nothing from it).
+Attention position (cfg.unet.attn_pos): without it the attention blocks' tokens carry no position
+(a conv UNet's features know where they are only through padding), so every pixel of empty table asks
+cross-attention the same question and gets the same answer, and "draw the object HERE, where the goal
+scene or z_align's patch says" has no way in: the gpu-preset planner drew blurred copies of the moved
+object at several places (docs/training.md, sessions 11 and 19). With the switch on, each token gets a
+fixed code of its pixel position and view through a zero-initialised projection (an untrained switch
+changes nothing); an absent key (configs saved before it existed) means off.
 A learned null token is always visible in the context, so dropping every condition leaves attention
 well defined (the unconditional branch of guidance).
 """
@@ -63,16 +70,25 @@ class ResBlock(nn.Module):
 
 
 class AttnBlock(nn.Module):
-  """Joint self-attention over all views' pixels, then cross-attention to the condition tokens."""
+  """Joint self-attention over all views' pixels, then cross-attention to the condition tokens.
+  pos: each pixel token first gets its position (layers.position_code_2d and its view, through a
+  zero-initialised projection), so attention can tell two pixels of equal content apart."""
   heads: int
   num_views: int
   dtype: jnp.dtype = jnp.float32
+  pos: bool = False
 
   @nn.compact
   def __call__(self, x, context, context_mask):
     bv, h, w, c = x.shape
     b = bv // self.num_views
     tok = x.reshape(b, self.num_views * h * w, c)
+    if self.pos:
+      code = layers.position_code_2d(h, w)
+      view = jnp.repeat(jnp.eye(self.num_views, dtype=jnp.float32), h * w, axis=0)
+      code = jnp.concatenate([jnp.tile(code, (self.num_views, 1)), view], -1)      # [V*h*w, 4F+V]
+      tok = tok + nn.Dense(c, dtype=self.dtype, kernel_init=nn.initializers.zeros, name='pos_in')(
+          code.astype(self.dtype))[None]
     tok = layers.SelfAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok)
     tok = layers.CrossAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok, context, context_mask)
     return tok.reshape(bv, h, w, c)
@@ -105,6 +121,7 @@ class UNet(nn.Module):
   stem: int = 2               # space-to-depth factor of the input (1 = none)
   dtype: jnp.dtype = jnp.float32
   align_grid: tuple = ()      # (h, w) patch grid of z_align: spatial align on; () = off
+  attn_pos: bool = False      # attention tokens know their pixel's position (AttnBlock.pos)
 
   @nn.compact
   def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None):
@@ -134,7 +151,7 @@ class UNet(nn.Module):
     ctx_mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask], 1)
 
     def attn(x, name):
-      return AttnBlock(self.heads, v, self.dtype, name=name)(x, ctx, ctx_mask)
+      return AttnBlock(self.heads, v, self.dtype, pos=self.attn_pos, name=name)(x, ctx, ctx_mask)
 
     h = nn.Conv(self.base, (3, 3), dtype=self.dtype, name='conv_in')(h)
     grid = None

@@ -38,7 +38,10 @@ def _base() -> ml_collections.ConfigDict:
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
       # key (configs saved before it existed) means False.
-      spatial_align=False))
+      spatial_align=False,
+      # attn_pos: E's attention tokens get their pixel's position (nn/unet.py says why); an absent key
+      # (configs saved before it existed) means False.
+      attn_pos=False))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
@@ -162,6 +165,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('unet.num_res', u.num_res, '[1, 4]')
   if not isinstance(u.get('spatial_align', False), bool):
     bad('unet.spatial_align', u.spatial_align, 'True or False')
+  if not isinstance(u.get('attn_pos', False), bool):
+    bad('unet.attn_pos', u.attn_pos, 'True or False')
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion
