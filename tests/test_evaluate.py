@@ -516,7 +516,7 @@ def _eval_doc(outcomes, **fields):
   return doc
 
 
-def _outcome(task, seed, successes):
+def _merge_outcome(task, seed, successes):
   return {'task': task, 'seed': seed, 'episodes': 10, 'successes': successes, 'actions': 20, 'clipped': 1,
           'reach_sum': 0.5, 'reach_count': 20}
 
@@ -525,8 +525,8 @@ def test_merge_evals_recomputes_the_row_from_outcomes_and_refuses_what_is_not_on
   import json as _json
   from cotdiff_jax.eval import tables
   from experiments import merge_evals
-  pick = [_outcome('rearrange', s, 9 - s) for s in (0, 1)] + [_outcome('same_shape', s, 7 + s) for s in (0, 1)]
-  push = [_outcome('sweep_without_touching', s, 5 + 3 * s) for s in (0, 1)]
+  pick = [_merge_outcome('rearrange', s, 9 - s) for s in (0, 1)] + [_merge_outcome('same_shape', s, 7 + s) for s in (0, 1)]
+  push = [_merge_outcome('sweep_without_touching', s, 5 + 3 * s) for s in (0, 1)]
   a, b = _eval_doc(pick), _eval_doc(push, git_commit='c2')
   merged = merge_evals.merge([a, b], ['a.json', 'b.json'])
   assert merged['summary'] == tables.summarize(pick + push)
@@ -544,7 +544,7 @@ def test_merge_evals_recomputes_the_row_from_outcomes_and_refuses_what_is_not_on
   with pytest.raises(ValueError, match='other weights'):
     merge_evals.merge([a, other], ['a.json', 'b.json'])
   with pytest.raises(ValueError, match=r'same_shape, seed 1'):
-    merge_evals.merge([a, _eval_doc([_outcome('same_shape', 1, 3)])], ['a.json', 'b.json'])
+    merge_evals.merge([a, _eval_doc([_merge_outcome('same_shape', 1, 3)])], ['a.json', 'b.json'])
   # A decoding rule that acts on one file's tasks only may differ when allowed; both values are kept.
   travel = _eval_doc(push, decode_push_travel=0.012)
   with pytest.raises(ValueError, match='--allow decode_push_travel'):
@@ -568,8 +568,8 @@ def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
   from experiments import report
   evals = tmp_path / 'evals'
   evals.mkdir()
-  old = _eval_doc([_outcome('rearrange', 0, 2)], benchmark_version='0.2.0')
-  new = _eval_doc([_outcome('rearrange', 0, 9)])
+  old = _eval_doc([_merge_outcome('rearrange', 0, 2)], benchmark_version='0.2.0')
+  new = _eval_doc([_merge_outcome('rearrange', 0, 9)])
   (evals / 'old.json').write_text(_json.dumps(old))
   (evals / 'new.json').write_text(_json.dumps(new))
   out = tmp_path / 'results.md'

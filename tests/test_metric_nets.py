@@ -236,8 +236,8 @@ def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
                     '--out', md, '--fig_dir', str(tmp_path / 'img')])
   assert rc == 0
   text = open(md).read()
-  assert 'CoTDiffusion (paper) | - | 59.0 | 51.7 | 83.1 | 64.6' in text
-  assert 'VIMA (paper) | - | 43.1 | 38.2 | 67.2 | 49.5' in text
+  assert 'CoTDiffusion (paper) | - | - | 59.0 | 51.7 | 83.1 | 64.6' in text
+  assert 'VIMA (paper) | - | - | 43.1 | 38.2 | 67.2 | 49.5' in text
   assert featlib.FEATURE_NAME in text and instrlib.CONTRASTIVE_NAME in text
   assert summary['nets']['features']['sha256'][:16] in text
   assert '| cotdiff | rearrange |' in text and '50.0 ± 5.0' in text and 'planner: 10' in text
