@@ -90,8 +90,9 @@ def benchmark_of(e: dict) -> str:
 
 def _version_sort_key(v) -> tuple:
   """Newest benchmark version first; unrecorded versions last."""
+  from envs.tabletop import version
   try:
-    return tuple(-int(x) for x in str(v).split(' ')[0].split('.'))
+    return tuple(-x for x in version.parse(str(v).split(' ')[0]))   # '0.2.0 (env hash)' -> 0.2.0
   except ValueError:
     return (1,)
 

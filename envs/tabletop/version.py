@@ -7,13 +7,14 @@ BENCHMARK_VERSION = '0.3.0'
 SUPPORTED_VERSIONS = ('0.2.0', '0.3.0')
 
 
-def _parse(v: str) -> tuple[int, ...]:
+def parse(v: str) -> tuple[int, ...]:
+  """'0.3.0' -> (0, 3, 0); ValueError for anything else."""
   return tuple(int(x) for x in v.split('.'))
 
 
 def since(version: str, first: str) -> bool:
   """True when benchmark `version` has the change first made in version `first`."""
-  return _parse(version) >= _parse(first)
+  return parse(version) >= parse(first)
 
 
 # Evaluation JSONs written before they recorded benchmark_version (commit acf3910) name only the env
