@@ -14,7 +14,8 @@ optimiser can freeze or re-weight them with optax.multi_transform):
     models.align_apply(pp, x0, xi, prompt) -> z_align [B, Na, D]        (Na = V*h*w)
     models.mask_logits(pp, z_align) -> f32 [B, V, h, w]
     models.unet_apply(pp, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
-                      drop=None, train=False, rng=None) -> f32 [B, V, H, W, 3]
+                      drop=None, train=False, rng=None, scene=None) -> f32 [B, V, H, W, 3]
+        (scene = Condition.scene: the goal-scene planes, needed with unet.scene_concat)
 Policy and baseline (separate trees):
     models.policy_apply(params['policy'], obs, subgoal) -> logits dict
     models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
@@ -75,6 +76,7 @@ class EpisodeContext:
   v0: jax.Array             # V(x_0) [B, Na, D]
   prompt_tokens: jax.Array  # [B, L', D]
   prompt_mask: jax.Array    # bool [B, L']
+  scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
 
 
 @struct.dataclass
@@ -82,6 +84,7 @@ class Condition:
   z_align: jax.Array        # [B, Na, D]
   prompt_tokens: jax.Array  # [B, L', D]
   prompt_mask: jax.Array    # bool [B, L']
+  scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
 
 
 class Planner(nn.Module):
@@ -107,7 +110,8 @@ class Planner(nn.Module):
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
                           u.frame_concat, u.stem, dt,
                           align_grid=patches if u.get('spatial_align', False) else (),
-                          attn_pos=bool(u.get('attn_pos', False)))
+                          attn_pos=bool(u.get('attn_pos', False)),
+                          scene_concat=scene_concat_of(c))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -126,7 +130,7 @@ class Planner(nn.Module):
   def mask_logits(self, z_align):
     return self.mask_head(z_align)
 
-  def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop):
+  def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None):
     b = x_t.shape[0]
     chex.assert_shape(drop, (b, len(guidance.COND_NAMES)))
     seg = self.context_segment.astype(z_align.dtype)
@@ -134,14 +138,20 @@ class Planner(nn.Module):
     na = z_align.shape[1]
     ctx_mask = jnp.concatenate([jnp.broadcast_to(~drop[:, 1:2], (b, na)), pmask & ~drop[:, 2:3]], 1)
     spatial = jnp.where(drop[:, 1:2, None], 0, z_align) if self.unet.align_grid else None
-    return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0], spatial)
+    if self.unet.scene_concat:
+      if scene is None:
+        raise ValueError('unet.scene_concat=True: E needs the goal-scene planes (Condition.scene)')
+      scene = jnp.where(drop[:, 2, None, None, None, None], 0.0, scene)   # part of the prompt
+    return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0], spatial,
+                     scene if self.unet.scene_concat else None)
 
   def __call__(self, x0, xi, x_t, t, direction, tokens, img_ref, mask, bank_images, bank_mask):
     """Touches every part once (used by init)."""
     ptok, pmask = self.encode_prompt(tokens, img_ref, mask, bank_images, bank_mask)
     za = self.align_tokens(x0, xi, ptok, pmask)
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
-    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop)
+    scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
+    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene)
 
 
 TREES = ('planner', 'policy', 'abstract')   # the parameter trees of Models.init
@@ -203,10 +213,16 @@ class Models:
     return self._apply(params, prompt.tokens, prompt.img_ref, prompt.mask, prompt.bank_images,
                        prompt.bank_mask, method=Planner.encode_prompt)
 
+  def scene(self, prompt: Prompt):
+    """The goal-scene planes E's input takes with unet.scene_concat, else None (not computed)."""
+    if not scene_concat_of(self.cfg):
+      return None
+    return unet.scene_planes(prompt.bank_images, prompt.bank_mask, prompts.SCENE_BANK_INDEX)
+
   def episode_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
     ptok, pmask = self.encode_prompt(params, prompt)
     v0 = self._apply(params, x0, method=Planner.vision_tokens)
-    return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask)
+    return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask, scene=self.scene(prompt))
 
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:
@@ -215,11 +231,12 @@ class Models:
     if context is None:
       ptok, pmask = self.encode_prompt(params, prompt)
       za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
+      scene = self.scene(prompt)
     else:
-      ptok, pmask = context.prompt_tokens, context.prompt_mask
+      ptok, pmask, scene = context.prompt_tokens, context.prompt_mask, context.scene
       chex.assert_axis_dimension(context.v0, 0, xi.shape[0])
       za = self._apply(params, context.v0, xi, ptok, pmask, method=Planner.align_from_reference)
-    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask)
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene)
 
   def condition_without_align(self, params, xi, prompt: Prompt | None,
                               context: EpisodeContext | None = None) -> Condition:
@@ -227,12 +244,13 @@ class Models:
     though the UNet masks them out anyway, so the result cannot depend on S."""
     if context is None:
       ptok, pmask = self.encode_prompt(params, prompt)
+      scene = self.scene(prompt)
     else:
-      ptok, pmask = context.prompt_tokens, context.prompt_mask
+      ptok, pmask, scene = context.prompt_tokens, context.prompt_mask, context.scene
     c = self.cfg
     h, w = vision.patch_grid(c.height, c.width, c.vision.patch)
     za = jnp.zeros((xi.shape[0], len(c.views) * h * w, c.token_width), layers.compute_dtype(c.dtype))
-    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask)
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene)
 
   def align_apply(self, params, x0, xi, prompt: Prompt):
     return self.condition(params, x0, xi, prompt).z_align
@@ -241,7 +259,7 @@ class Models:
     return self._apply(params, z_align, method=Planner.mask_logits)
 
   def unet_apply(self, params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
-                 drop=None, train: bool = False, rng=None):
+                 drop=None, train: bool = False, rng=None, scene=None):
     b = x_t.shape[0]
     if drop is None:
       if train:
@@ -252,7 +270,7 @@ class Models:
         drop = jnp.zeros((b, len(guidance.COND_NAMES)), bool)
     direction = jnp.broadcast_to(jnp.asarray(direction, jnp.int32), (b,))
     return self._apply(params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction, drop,
-                       method=Planner.denoise)
+                       scene, method=Planner.denoise)
 
   def denoiser(self, params, cond: Condition, cond_frame, direction=0):
     """model_fn(x_t, t, drop) for guidance.guided: the conditions tiled to the guided batch size."""
@@ -260,9 +278,10 @@ class Models:
 
     def fn(x_t, t, drop):
       reps = x_t.shape[0] // b
-      tile = lambda a: jnp.concatenate([a] * reps, 0)
+      tile = lambda a: None if a is None else jnp.concatenate([a] * reps, 0)
       return self.unet_apply(params, x_t, t, tile(cond_frame), tile(cond.z_align), tile(cond.prompt_tokens),
-                             tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop)
+                             tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop,
+                             scene=tile(cond.scene))
     return fn
 
   # ----- policy and baseline -----
@@ -290,6 +309,11 @@ class Models:
 def to_uint8(images):
   """[-1, 1] floats -> u8 [0, 255] (the env's image format)."""
   return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
+
+
+def scene_concat_of(cfg) -> bool:
+  """cfg.unet.scene_concat; False for configs saved before the key existed."""
+  return bool(cfg.unet.get('scene_concat', False))
 
 
 def prompt_image_grid(cfg) -> tuple:

@@ -53,7 +53,7 @@ def summary_rows(cfg, batch: int = 1):
       ('D (mask head)', pp['mask_head'], compiled_flops(m.mask_logits, pp, cond.z_align)),
       ('E (UNet, one forward)', pp['unet'],
        compiled_flops(lambda p, x, tt, c: m.unet_apply(p, x, tt, img, c.z_align, c.prompt_tokens,
-                                                       c.prompt_mask, 0), pp, x_t, t, cond)),
+                                                       c.prompt_mask, 0, scene=c.scene), pp, x_t, t, cond)),
       (f'E guided ({k1} passes in one call)', {}, compiled_flops(guided_unet, pp, x_t, t, cond)),
       ('F (goal policy)', params['policy'], compiled_flops(m.policy_apply, params['policy'], img, img)),
       ('abstract planner (baseline)', params['abstract'],

@@ -570,3 +570,51 @@ def test_attn_pos_planner_runs_and_validates():
   validate_model_config(c)
   off = random_params(models_lib.make_models(c), jax.random.PRNGKey(7))['planner']
   assert not any('pos_in' in '/'.join(map(str, k)) for k, _ in jax.tree_util.tree_flatten_with_path(off)[0])
+
+
+def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
+  """unet.scene_concat: the goal scene joins E's input, so a change of the scene at some pixels moves E's
+  output there, and nowhere else much; dropping 'prompt' removes it; a prompt without a scene gives zero
+  planes whatever its bank's slot 0 holds; the episode context carries the same planes; an absent key
+  means off (3 + 3 input channels, not 3 + 3 + 4)."""
+  from cotdiff_jax.nn import unet as unet_lib
+  c = tiny_cfg()
+  c.unet.scene_concat = True
+  validate_model_config(c)
+  m = models_lib.make_models(c)
+  pp = random_params(m, jax.random.PRNGKey(7))['planner']
+  stem = c.unet.stem
+  assert pp['unet']['conv_in']['kernel'].shape[2] == (3 + 3 + unet_lib.SCENE_CHANNELS) * stem * stem
+  data, prompt = batch(jax.random.PRNGKey(8))
+  x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
+  t = jnp.array([3, 17])
+
+  def out(pr, drop):
+    cond = m.condition(pp, data['x0'], data['xi'], pr)
+    return m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
+                        drop=drop, scene=cond.scene)
+  run = jax.jit(out)
+  keep = jnp.zeros((B, 3), bool)
+  ref = run(prompt, keep)
+  # Repaint the scene's top view at rows 0-3, cols 20-27 only. The prompt's image tokens see the change
+  # too (pooled over the image), so the far pixels move a little; the near ones must move much more.
+  bank = prompt.bank_images.at[:, 0, 0, 0:4, 20:28].set(255 - prompt.bank_images[:, 0, 0, 0:4, 20:28])
+  moved = prompt.replace(bank_images=bank)
+  delta = np.abs(np.asarray(run(moved, keep) - ref))[:, 0].mean(-1)
+  near, far = delta[:, 0:4, 20:28].mean(), delta[:, 10:, 0:10].mean()
+  assert near > 5 * far, (near, far)
+  # S reads the prompt too, so z_align changes with it: drop both to see that the planes drop with 'prompt'.
+  drop_prompt = keep.at[:, 1:].set(True)
+  np.testing.assert_allclose(run(moved, drop_prompt), run(prompt, drop_prompt), atol=1e-6)
+  # No scene in the prompt: the planes are zero, whatever slot 0 of the bank holds.
+  no_scene = prompt.replace(bank_mask=prompt.bank_mask.at[:, 0].set(False))
+  planes = np.asarray(m.scene(no_scene))
+  assert planes.shape == (B, 2, 16, 32, unet_lib.SCENE_CHANNELS) and not planes.any()
+  assert (np.asarray(m.scene(prompt))[..., 3] == 1).all()
+  ctx = m.episode_context(pp, data['x0'], prompt)
+  np.testing.assert_array_equal(m.condition(pp, None, data['xi'], None, ctx).scene, m.scene(prompt))
+  del c.unet['scene_concat']
+  validate_model_config(c)
+  off = jax.eval_shape(models_lib.make_models(c).init, jax.random.PRNGKey(0))['planner']
+  assert off['unet']['conv_in']['kernel'].shape[2] == 6 * stem * stem
+  assert models_lib.make_models(c).scene(prompt) is None

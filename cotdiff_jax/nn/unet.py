@@ -30,6 +30,13 @@ scene or z_align's patch says" has no way in: the gpu-preset planner drew blurre
 object at several places (docs/training.md, sessions 11 and 19). With the switch on, each token gets a
 fixed code of its pixel position and view through a zero-initialised projection (an untrained switch
 changes nothing); an absent key (configs saved before it existed) means off.
+Scene concat (cfg.unet.scene_concat): rearrange prompts show the goal scene, an image of the dragged
+objects at their targets rendered by the observation's own cameras, so where each object goes is a pixel
+of that image at the very pixel where E must draw it. Through the prompt encoder it reaches E only as
+pooled tokens, and four ways of adding "where" to those paths gave nothing at tiny scale (docs/training.md,
+sessions 10 and 19). With the switch on, the scene image and a presence plane (4 channels; zeros for
+prompts without a scene) join x_t and the frame along channels, pixel-aligned like the frame. It is part
+of the prompt: dropping 'prompt' for guidance zeroes it. An absent key means off.
 A learned null token is always visible in the context, so dropping every condition leaves attention
 well defined (the unconditional branch of guidance).
 """
@@ -42,6 +49,19 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from cotdiff_jax.nn import layers
+
+
+SCENE_CHANNELS = 4   # the goal scene's RGB in [-1, 1], then 1 where the prompt has a scene
+
+
+def scene_planes(bank_images, bank_mask, scene_index: int = 0):
+  """The goal scene of each prompt as E's extra input planes: bank_images u8 [B, S, V, H, W, 3],
+  bank_mask bool [B, S] -> f32 [B, V, H, W, SCENE_CHANNELS]; all zeros where the prompt has no scene."""
+  chex.assert_rank(bank_images, 6)
+  has = bank_mask[:, scene_index][:, None, None, None, None]
+  rgb = jnp.where(has, layers.to_unit_range(bank_images[:, scene_index]), 0.0)
+  flag = jnp.broadcast_to(has, rgb.shape[:-1] + (1,)).astype(jnp.float32)
+  return jnp.concatenate([rgb.astype(jnp.float32), flag], -1)
 
 
 def _groups(ch: int) -> int:
@@ -122,10 +142,14 @@ class UNet(nn.Module):
   dtype: jnp.dtype = jnp.float32
   align_grid: tuple = ()      # (h, w) patch grid of z_align: spatial align on; () = off
   attn_pos: bool = False      # attention tokens know their pixel's position (AttnBlock.pos)
+  scene_concat: bool = False  # the goal scene's planes [B, V, H, W, SCENE_CHANNELS] join the input
 
   @nn.compact
-  def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None):
-    """spatial: [B, V*h*w, D] per-patch tokens (z_align with its drop applied), used when align_grid."""
+  def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None,
+               scene=None):
+    """spatial: [B, V*h*w, D] per-patch tokens (z_align with its drop applied), used when align_grid.
+    scene: [B, V, H, W, SCENE_CHANNELS] goal-scene planes (scene_planes, its drop applied), used when
+    scene_concat."""
     chex.assert_rank(x_t, 5)
     b, v, hh, ww, c = x_t.shape
     chex.assert_equal(v, self.num_views)
@@ -136,6 +160,9 @@ class UNet(nn.Module):
       chex.assert_equal_shape([x_t, cond_frame])
       frame = jnp.where(drop_frame[:, None, None, None, None], 0.0, cond_frame).astype(self.dtype)
       inp = jnp.concatenate([inp, frame], -1)
+    if self.scene_concat:
+      chex.assert_shape(scene, (b, v, hh, ww, SCENE_CHANNELS))
+      inp = jnp.concatenate([inp, scene.astype(self.dtype)], -1)
     h = space_to_depth(inp.reshape(b * v, hh, ww, inp.shape[-1]), self.stem)
 
     tdim = 4 * self.base

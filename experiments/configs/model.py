@@ -41,7 +41,11 @@ def _base() -> ml_collections.ConfigDict:
       spatial_align=False,
       # attn_pos: E's attention tokens get their pixel's position (nn/unet.py says why); an absent key
       # (configs saved before it existed) means False.
-      attn_pos=False))
+      attn_pos=False,
+      # scene_concat: the prompt's goal-scene image (bank index 0; rendered by the same cameras as the
+      # observation) joins E's input channels beside x_t and the frame (nn/unet.py says why); an absent
+      # key means off.
+      scene_concat=False))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
@@ -167,6 +171,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('unet.spatial_align', u.spatial_align, 'True or False')
   if not isinstance(u.get('attn_pos', False), bool):
     bad('unet.attn_pos', u.attn_pos, 'True or False')
+  if not isinstance(u.get('scene_concat', False), bool):
+    bad('unet.scene_concat', u.scene_concat, 'True or False')
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion
