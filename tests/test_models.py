@@ -618,3 +618,35 @@ def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
   off = jax.eval_shape(models_lib.make_models(c).init, jax.random.PRNGKey(0))['planner']
   assert off['unet']['conv_in']['kernel'].shape[2] == 6 * stem * stem
   assert models_lib.make_models(c).scene(prompt) is None
+
+
+def test_grown_weights_compute_what_the_old_model_did():
+  """train/grow: weights trained without attn_pos and scene_concat, grown into a model with both on,
+  give the old model's output exactly (new parts start inert); a shape growing does not explain is
+  refused."""
+  from cotdiff_jax.train import grow
+  old_cfg = tiny_cfg()
+  new_cfg = tiny_cfg(attn_pos=True, scene_concat=True)
+  old_m, new_m = models_lib.make_models(old_cfg), models_lib.make_models(new_cfg)
+  old_pp = random_params(old_m, jax.random.PRNGKey(11))['planner']
+  switches = grow.grown_switches(old_cfg.to_dict(), new_cfg.to_dict())
+  assert switches == ('attn_pos', 'scene_concat')
+  assert grow.grown_switches(new_cfg.to_dict(), old_cfg.to_dict()) == ()
+  fresh = new_m.init(jax.random.PRNGKey(0), trees=('planner',))['planner']
+  loaded = jax.tree.map(np.asarray, old_pp)
+  pp = grow.grow_params(fresh, loaded, new_cfg.to_dict(), switches)
+  data, prompt = batch(jax.random.PRNGKey(12))
+  x_t = jax.random.normal(jax.random.PRNGKey(13), (B, 2, 16, 32, 3))
+  t = jnp.array([3, 17])
+
+  def out(m, p):
+    cond = m.condition(p, data['x0'], data['xi'], prompt)
+    return m.unet_apply(p, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
+                        scene=cond.scene)
+  ref = jax.jit(lambda p: out(old_m, p))(old_pp)
+  assert float(jnp.abs(ref).max()) > 1e-2
+  np.testing.assert_allclose(jax.jit(lambda p: out(new_m, p))(pp), ref, atol=1e-5)
+  bad = dict(loaded, unet=dict(loaded['unet'], conv_out=dict(loaded['unet']['conv_out'],
+                                                            bias=np.zeros(5, np.float32))))
+  with pytest.raises(ValueError, match='conv_out'):
+    grow.grow_params(fresh, bad, new_cfg.to_dict(), switches)

@@ -26,7 +26,7 @@ import numpy as np
 from cotdiff_jax import models as models_lib
 from cotdiff_jax.nn import policy
 from cotdiff_jax.train import checkpoint, guard, logging as logging_lib, optim, sharding, source as source_lib
-from cotdiff_jax.train import stages, state as state_lib
+from cotdiff_jax.train import grow, stages, state as state_lib
 from envs.tabletop import config as envcfg
 
 # What a stage-1 checkpoint must share with stage 2 for its S to be usable.
@@ -107,14 +107,23 @@ def load_init_from(c, params, meta: dict):
   want = dict(meta)
   if old.get('train_config') is None:
     want = {k: v for k, v in want.items() if k != 'train_config'}
-  checkpoint.check_compatible(_without_free_model_fields(_env_without_version(old)),
-                              _without_free_model_fields(_env_without_version(want)), INIT_FROM_FIELDS)
-  if jax.tree.structure(loaded) != jax.tree.structure(params):
-    raise ValueError(f'init_from={c.init_from!r}: its parameter tree differs from this stage\'s')
-  params = jax.tree.map(lambda fresh, w: jnp.asarray(w, fresh.dtype).reshape(fresh.shape), params, loaded)
+  # Switches that add only inert parts (grow.GROWABLE) may be turned on: the weights then grow into them.
+  switches = grow.grown_switches(old.get('model_config') or {}, want.get('model_config') or {})
+  old_cmp = dict(old, model_config=grow.without_grown(old.get('model_config') or {}, switches))
+  want_cmp = dict(want, model_config=grow.without_grown(want.get('model_config') or {}, switches))
+  checkpoint.check_compatible(_without_free_model_fields(_env_without_version(old_cmp)),
+                              _without_free_model_fields(_env_without_version(want_cmp)), INIT_FROM_FIELDS)
+  if switches:
+    params = jax.tree.map(jnp.asarray, grow.grow_params(params, loaded, want['model_config'], switches))
+  else:
+    if jax.tree.structure(loaded) != jax.tree.structure(params):
+      raise ValueError(f'init_from={c.init_from!r}: its parameter tree differs from this stage\'s')
+    params = jax.tree.map(lambda fresh, w: jnp.asarray(w, fresh.dtype).reshape(fresh.shape), params, loaded)
   before = int(old.get('steps_before') or 0) + int(old.get('step') or 0)
   notes = dict(init_from=os.path.abspath(c.init_from), init_from_step=old.get('step'),
                init_from_sha256=old.get('release_sha256'), steps_before=before)
+  if switches:
+    notes['init_from_grown'] = list(switches)
   # Examples, not steps, say how much data the weights saw: the run continued may use another batch.
   examples = release.examples_seen_by(old)
   if examples is not None:
@@ -193,7 +202,7 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
     for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before',
-              'examples_before', 'init_from_benchmark_version'):
+              'examples_before', 'init_from_benchmark_version', 'init_from_grown'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:

@@ -61,7 +61,7 @@ MANIFEST_FROM_META = {
     'policy_head': 'policy_head', 'global_batch': 'global_batch', 'tasks': 'tasks', 'saved_at': 'saved_at',
     'devices': 'devices', 'steps_before': 'steps_before', 'examples_before': 'examples_before',
     'init_from': 'init_from',
-    'init_from_benchmark_version': 'init_from_benchmark_version'}
+    'init_from_benchmark_version': 'init_from_benchmark_version', 'init_from_grown': 'init_from_grown'}
 
 
 def examples_seen_by(meta: dict) -> int | None:
