@@ -311,6 +311,25 @@ def to_uint8(images):
   return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
 
 
+# Model config keys added after weights were released, and what their absence means: every reader
+# uses these values through .get, and comparing a saved config with a new one (init_from) fills them in
+# first, so weights saved before a switch existed match a config with that switch off.
+ABSENT_MEANS = {
+    'unet.spatial_align': False, 'unet.attn_pos': False, 'unet.scene_concat': False,
+    'prompt.image_grid': [], 'policy.heatmap_width': 0,
+    'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False}
+
+
+def fill_absent(model: dict) -> dict:
+  """A model config as a (JSON) dict with every ABSENT_MEANS key it lacks set to what its absence means."""
+  out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in model.items()}
+  for dotted, value in ABSENT_MEANS.items():
+    part, key = dotted.split('.')
+    if isinstance(out.get(part), dict) and key not in out[part]:
+      out[part][key] = value
+  return out
+
+
 def scene_concat_of(cfg) -> bool:
   """cfg.unet.scene_concat; False for configs saved before the key existed."""
   return bool(cfg.unet.get('scene_concat', False))

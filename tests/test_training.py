@@ -240,6 +240,10 @@ def test_init_from_a_release_continues_its_weights_and_counts_its_steps(tmp_path
   assert models.push_target('policy') == 'block'
   _, _, notes = loop.init_stage_params(c, 'policy', models, model_cfg, meta)
   assert notes['init_from_push_target'] == 'spatula'
+  # Weights saved before a model switch existed continue under a config that has it off.
+  del manifest['model_config']['unet']['attn_pos'], manifest['model_config']['unet']['scene_concat']
+  manifest_path.write_text(json.dumps(manifest))
+  loop.init_stage_params(c, 'policy', models, model_cfg, meta)
   manifest['env_config']['placement_tries'] += 1
   manifest_path.write_text(json.dumps(manifest))
   with pytest.raises(ValueError, match='env_config.placement_tries'):
