@@ -77,7 +77,8 @@ def forward_all(m, params, data, prompt, t, x_t):
   cond = m.condition(pp, data['x0'], data['xi'], prompt)
   return {'z_align': cond.z_align, 'prompt_tokens': cond.prompt_tokens,
           'mask': m.mask_logits(pp, cond.z_align),
-          'unet': m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0),
+          'unet': m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
+                               scene=cond.scene),
           'policy': m.policy_apply(params['policy'], data['xi'], data['xnext']),
           'abstract': m.abstract_apply(params['abstract'], data['xi'], prompt)}
 
@@ -149,7 +150,7 @@ def test_gradients_reach_every_parameter(setup):
     l_mask, _ = losses.mask_loss(m.mask_logits(pp, cond.z_align), change, m.cfg.vision.patch)
     # One UNet call covers both directions (one example each), so both direction embeddings train.
     out = m.unet_apply(pp, x_t, jnp.array([2, 11]), data['xi'], cond.z_align, cond.prompt_tokens,
-                       cond.prompt_mask, jnp.array([0, 1]))
+                       cond.prompt_mask, jnp.array([0, 1]), scene=cond.scene)
     l_pol, _ = m.policy_loss(m.policy_apply(p['policy'], data['xi'], data['xnext']), action, sym)
     l_abs, _ = m.policy_loss(m.abstract_apply(p['abstract'], data['xi'], prompt), action, sym)
     return jnp.mean((out - x_t) ** 2) + l_mask + l_pol + l_abs
@@ -173,7 +174,8 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
     add = lambda a: a[None]
     pr1 = jax.tree_util.tree_map(add, pr)
     cond = m.condition(pp, add(x0), add(xi), pr1)
-    out = m.unet_apply(pp, add(xt), add(tt), add(xi), cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0)
+    out = m.unet_apply(pp, add(xt), add(tt), add(xi), cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
+                       scene=cond.scene)
     return cond.z_align[0], out[0]
 
   one = [single(data['x0'][i], data['xi'][i], jax.tree_util.tree_map(lambda a: a[i], prompt), t[i], x_t[i])
@@ -185,8 +187,10 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
 
 
 def test_frame_concat_switch_changes_input_channels_only():
-  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True)).init_planner, jax.random.PRNGKey(0))
-  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False)).init_planner, jax.random.PRNGKey(0))
+  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True, scene_concat=False)).init_planner,
+                      jax.random.PRNGKey(0))
+  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False, scene_concat=False)).init_planner,
+                       jax.random.PRNGKey(0))
   flat_on = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(on)[0]}
   flat_off = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(off)[0]}
   assert flat_on.keys() == flat_off.keys()
@@ -226,7 +230,7 @@ def test_guided_unet_weight_one_equals_conditional(setup, outputs):
   m, params = setup
   pp = params['planner']
   _, (data, prompt, t, x_t), ref = outputs
-  cond = models_lib.Condition(ref['z_align'], ref['prompt_tokens'], prompt.mask)
+  cond = models_lib.Condition(ref['z_align'], ref['prompt_tokens'], prompt.mask, m.scene(prompt))
   pats = guidance.drop_patterns(m.cfg.diffusion.guidance_levels)
 
   @jax.jit
@@ -520,7 +524,7 @@ def test_spatial_align_lands_on_its_patch_and_drops_with_align():
   x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
   t = jnp.array([3, 17])
   run = jax.jit(lambda za, drop: m.unet_apply(pp, x_t, t, data['xi'], za, cond.prompt_tokens, cond.prompt_mask,
-                                              0, drop=drop))
+                                              0, drop=drop, scene=cond.scene))
   keep = jnp.zeros((B, 3), bool)
   ref = run(cond.z_align, keep)
   # Patch (row 0, col 1) of the top view covers pixels [0:4, 4:8] (patch 4).
@@ -625,7 +629,7 @@ def test_grown_weights_compute_what_the_old_model_did():
   give the old model's output exactly (new parts start inert); a shape growing does not explain is
   refused."""
   from cotdiff_jax.train import grow
-  old_cfg = tiny_cfg()
+  old_cfg = tiny_cfg(scene_concat=False)
   new_cfg = tiny_cfg(attn_pos=True, scene_concat=True)
   old_m, new_m = models_lib.make_models(old_cfg), models_lib.make_models(new_cfg)
   old_pp = random_params(old_m, jax.random.PRNGKey(11))['planner']

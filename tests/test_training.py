@@ -310,6 +310,7 @@ def test_init_from_grows_released_weights_into_scene_concat(tmp_path):
   """init_from with unet.scene_concat switched on: the old weights load (conv_in widened), the notes say
   what grew; a switch that is not growable (another width) is still refused."""
   old = tiny(tmp_path / 'a')
+  old.model.unet.scene_concat = False
   models_old = models_lib.make_models(T.resolve(old))
   # Shapes only (an init compile per tree is this file's cost in CI); values that differ per leaf.
   shapes = jax.eval_shape(lambda: stages.init_params(models_old, jax.random.key(3), 'diffusion'))

@@ -43,9 +43,10 @@ def _base() -> ml_collections.ConfigDict:
       # (configs saved before it existed) means False.
       attn_pos=False,
       # scene_concat: the prompt's goal-scene image (bank index 0; rendered by the same cameras as the
-      # observation) joins E's input channels beside x_t and the frame (nn/unet.py says why); an absent
-      # key means off.
-      scene_concat=False))
+      # observation) joins E's input channels beside x_t and the frame (nn/unet.py says why). On by
+      # default since session 20 (tiny rearrange 52.0% against 5.7% without, docs/training.md); False is
+      # the paper's E (frame and noise only). An absent key (configs saved before it) means off.
+      scene_concat=True))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
