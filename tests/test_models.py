@@ -83,6 +83,13 @@ def forward_all(m, params, data, prompt, t, x_t):
           'abstract': m.abstract_apply(params['abstract'], data['xi'], prompt)}
 
 
+def unet_out(m, pp, data, prompt, x_t, t, drop=None):
+  """E's forward output with S's condition (and the goal-scene planes, when the config has them)."""
+  cond = m.condition(pp, data['x0'], data['xi'], prompt)
+  return m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
+                      drop=drop, scene=cond.scene)
+
+
 @pytest.fixture(scope='module')
 def outputs(setup):
   m, params = setup
@@ -593,11 +600,7 @@ def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
   x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
   t = jnp.array([3, 17])
 
-  def out(pr, drop):
-    cond = m.condition(pp, data['x0'], data['xi'], pr)
-    return m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                        drop=drop, scene=cond.scene)
-  run = jax.jit(out)
+  run = jax.jit(lambda pr, drop: unet_out(m, pp, data, prompt=pr, x_t=x_t, t=t, drop=drop))
   keep = jnp.zeros((B, 3), bool)
   ref = run(prompt, keep)
   # Repaint the scene's top view at rows 0-3, cols 20-27 only. The prompt's image tokens see the change
@@ -642,14 +645,9 @@ def test_grown_weights_compute_what_the_old_model_did():
   data, prompt = batch(jax.random.PRNGKey(12))
   x_t = jax.random.normal(jax.random.PRNGKey(13), (B, 2, 16, 32, 3))
   t = jnp.array([3, 17])
-
-  def out(m, p):
-    cond = m.condition(p, data['x0'], data['xi'], prompt)
-    return m.unet_apply(p, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                        scene=cond.scene)
-  ref = jax.jit(lambda p: out(old_m, p))(old_pp)
+  ref = jax.jit(lambda p: unet_out(old_m, p, data, prompt, x_t, t))(old_pp)
   assert float(jnp.abs(ref).max()) > 1e-2
-  np.testing.assert_allclose(jax.jit(lambda p: out(new_m, p))(pp), ref, atol=1e-5)
+  np.testing.assert_allclose(jax.jit(lambda p: unet_out(new_m, p, data, prompt, x_t, t))(pp), ref, atol=1e-5)
   bad = dict(loaded, unet=dict(loaded['unet'], conv_out=dict(loaded['unet']['conv_out'],
                                                             bias=np.zeros(5, np.float32))))
   with pytest.raises(ValueError, match='conv_out'):
