@@ -337,3 +337,24 @@ def test_init_from_grows_released_weights_into_scene_concat(tmp_path):
   d_cfg = T.resolve(d)
   with pytest.raises(ValueError, match='model_config.unet.base'):
     loop.load_init_from(d, params, loop.stage_meta(d, 'diffusion', d_cfg, d.per_device_batch))
+
+
+def test_a_run_on_datasets_records_their_tasks(tmp_path):
+  """Checkpoint metadata names the tasks trained on: the datasets' (once each) when the run reads them,
+  not data.tasks (a session-20 run on two rearrange datasets was recorded as all eight tasks)."""
+  from envs import dataset
+  from envs.tabletop import config as envcfg
+  dirs = []
+  for task in ('rearrange', 'same_shape', 'rearrange'):
+    d = str(tmp_path / task)
+    if d not in dirs:
+      w = dataset.Writer(d, dataset.make_meta(envcfg.env_config(task), 'train', 0, 1, 1))
+      w.write_shard(0, {'frames': np.zeros((1, 2, 2, 8, 16, 3), np.uint8),
+                        'actions': np.zeros((1, 1, 6), np.float32), 'success': np.ones(1, bool)})
+    dirs.append(d)
+  c = tiny(tmp_path)
+  c.data.source, c.data.dirs = 'dataset', tuple(dirs)
+  assert source.trained_tasks(c) == ['rearrange', 'same_shape']
+  assert loop.stage_meta(c, 'policy', T.resolve(c), 4)['tasks'] == ['rearrange', 'same_shape']
+  c.data.source = 'synthetic'
+  assert source.trained_tasks(c) == list(c.data.tasks)

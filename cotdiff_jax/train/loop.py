@@ -58,7 +58,7 @@ def stage_meta(c, stage: str, model_cfg, global_batch: int, command: str | None 
   return checkpoint.make_meta(
       stage, model_cfg, envcfg.env_config_dict(c.env), command=command,
       train_config=c.to_dict(), global_batch=global_batch, devices=jax.device_count(),
-      tasks=list(c.data.tasks), policy_head=c.policy.head if stage == 'policy' else None, **extra)
+      tasks=source_lib.trained_tasks(c), policy_head=c.policy.head if stage == 'policy' else None, **extra)
 
 
 def resolve_stage1_dir(c) -> str | None:

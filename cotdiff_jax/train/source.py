@@ -183,13 +183,28 @@ def synthetic_chains(key, *, views, height, width, prompt_len, sub_len, steps, o
   return jax.vmap(one)(jax.random.split(key, episodes))
 
 
+def source_kind(c) -> str:
+  """c.data.source with 'auto' resolved: 'dataset' when dataset dirs are given, else 'ondevice'."""
+  if c.data.source == 'auto':
+    return 'dataset' if c.data.dirs else 'ondevice'
+  return c.data.source
+
+
+def trained_tasks(c) -> list[str]:
+  """The tasks a run trains on: its datasets' tasks (in dir order, once each) when it reads datasets,
+  else data.tasks."""
+  if source_kind(c) != 'dataset':
+    return list(c.data.tasks)
+  from envs import dataset
+  tasks = [dataset.open_meta(d)['task'] for d in c.data.dirs]
+  return list(dict.fromkeys(tasks))
+
+
 def make_source(c, batch_size: int) -> _Source:
   """The configured source (c: experiments/configs/train.py config). 'auto' = dataset dirs if given,
   else on-device rollouts."""
   d = c.data
-  kind = d.source
-  if kind == 'auto':
-    kind = 'dataset' if d.dirs else 'ondevice'
+  kind = source_kind(c)
   if kind == 'dataset':
     return DatasetSource(tuple(d.dirs), c.env, batch_size, d.seed)
   if kind == 'synthetic':
