@@ -106,11 +106,11 @@ class Planner(nn.Module):
                                            c.align.cross_depth, c.heads, dt)
     self.mask_head = mask_head.MaskHead(nv, patches, c.mask_head.hidden, dt)
     u = c.unet
-    # .get: configs saved before unet.spatial_align / attn_pos existed mean off.
+    # model_option: configs saved before unet.spatial_align / attn_pos / scene_concat existed mean off.
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
                           u.frame_concat, u.stem, dt,
-                          align_grid=patches if u.get('spatial_align', False) else (),
-                          attn_pos=bool(u.get('attn_pos', False)),
+                          align_grid=patches if model_option(c, 'unet.spatial_align') else (),
+                          attn_pos=bool(model_option(c, 'unet.attn_pos')),
                           scene_concat=scene_concat_of(c))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
@@ -312,12 +312,19 @@ def to_uint8(images):
 
 
 # Model config keys added after weights were released, and what their absence means: every reader
-# uses these values through .get, and comparing a saved config with a new one (init_from) fills them in
+# goes through model_option, and comparing a saved config with a new one (init_from) fills them in
 # first, so weights saved before a switch existed match a config with that switch off.
 ABSENT_MEANS = {
     'unet.spatial_align': False, 'unet.attn_pos': False, 'unet.scene_concat': False,
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False}
+
+
+def model_option(cfg, dotted: str):
+  """The value of an ABSENT_MEANS key ('part.key') in a model config (ConfigDict or dict), or what its
+  absence means."""
+  part, key = dotted.split('.')
+  return cfg[part].get(key, ABSENT_MEANS[dotted])
 
 
 def fill_absent(model: dict) -> dict:
@@ -332,12 +339,12 @@ def fill_absent(model: dict) -> dict:
 
 def scene_concat_of(cfg) -> bool:
   """cfg.unet.scene_concat; False for configs saved before the key existed."""
-  return bool(cfg.unet.get('scene_concat', False))
+  return bool(model_option(cfg, 'unet.scene_concat'))
 
 
 def prompt_image_grid(cfg) -> tuple:
   """cfg.prompt.image_grid as a tuple; () (off) for configs saved before the key existed."""
-  return tuple(int(g) for g in cfg.prompt.get('image_grid', ()))
+  return tuple(int(g) for g in model_option(cfg, 'prompt.image_grid'))
 
 
 def make_models(cfg) -> Models:
@@ -345,15 +352,15 @@ def make_models(cfg) -> Models:
   nv = len(cfg.views)
   p = cfg.policy
   a = cfg.abstract
-  # .get: configs saved before heatmap_width existed (checkpoint metadata) mean the flattened head.
-  heat = int(p.get('heatmap_width', 0))
+  # Configs saved before heatmap_width existed (checkpoint metadata) mean the flattened head.
+  heat = int(model_option(cfg, 'policy.heatmap_width'))
   if heat and 'top' not in tuple(cfg.views):
     raise ValueError(f'policy.heatmap_width={heat} needs the top view, model views are {tuple(cfg.views)}')
   pol = policy.GoalPolicy(nv, tuple(p.conv_widths), p.conv_out, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
                           heatmap_width=heat, heatmap_view=tuple(cfg.views).index('top') if heat else 0,
-                          heatmap_dilations=tuple(p.get('heatmap_dilations', policy.PLAIN_HEATMAP_DILATIONS)))
-  # .get: configs saved before abstract.spatial existed mean the flat head.
-  spatial = bool(a.get('spatial', False))
+                          heatmap_dilations=tuple(model_option(cfg, 'policy.heatmap_dilations')))
+  # Configs saved before abstract.spatial existed mean the flat head.
+  spatial = bool(model_option(cfg, 'abstract.spatial'))
   if spatial and 'top' not in tuple(cfg.views):
     raise ValueError(f'abstract.spatial=True needs the top view, model views are {tuple(cfg.views)}')
   abstract = policy.AbstractPlanner(

@@ -27,6 +27,8 @@ import warnings
 
 import numpy as np
 
+from envs.tabletop import version
+
 # The paper's Table 1 (L1 success, %), quoted only as the paper's numbers.
 PAPER_TABLE1 = {
     'CoTDiffusion (paper)': {'rearrange': 59.0, 'reasoning': 51.7, 'constraints': 83.1, 'overall': 64.6},
@@ -83,14 +85,12 @@ def benchmark_of(e: dict) -> str:
   identifies (JSONs older than the field), else '?'."""
   if e.get('benchmark_version'):
     return e['benchmark_version']
-  from envs.tabletop.version import ENV_HASH_VERSIONS
-  found = {ENV_HASH_VERSIONS.get(m.get('env_config_hash')) for m in (e.get('models') or {}).values()}
+  found = {version.ENV_HASH_VERSIONS.get(m.get('env_config_hash')) for m in (e.get('models') or {}).values()}
   return f'{found.pop()} (env hash)' if len(found) == 1 and None not in found else '?'
 
 
 def _version_sort_key(v) -> tuple:
   """Newest benchmark version first; unrecorded versions last."""
-  from envs.tabletop import version
   try:
     return tuple(-x for x in version.parse(str(v).split(' ')[0]))   # '0.2.0 (env hash)' -> 0.2.0
   except ValueError:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from cotdiff_jax import models as models_lib
 from cotdiff_jax.nn import unet as unet_lib
 
 # Switches (under model_config.unet) that add only parts that start inert.
@@ -26,8 +27,8 @@ NEW_PARTS = {'attn_pos': "['pos_in']", 'scene_concat': None}
 
 def grown_switches(old_model: dict, new_model: dict) -> tuple[str, ...]:
   """The GROWABLE switches off (or absent) in old_model and on in new_model (model configs as dicts)."""
-  old_u, new_u = dict(old_model.get('unet') or {}), dict(new_model.get('unet') or {})
-  return tuple(s for s in GROWABLE if bool(new_u.get(s, False)) and not bool(old_u.get(s, False)))
+  on = lambda model, s: bool(models_lib.model_option(model, f'unet.{s}'))
+  return tuple(s for s in GROWABLE if on(new_model, s) and not on(old_model, s))
 
 
 def without_grown(model: dict, switches) -> dict:
@@ -58,14 +59,15 @@ def grow_params(fresh, loaded, model: dict, switches):
   config as a dict; switches: grown_switches(old, new). -> the new tree with every
   old value in place. Raises ValueError on a parameter the old weights have and the new model lacks, or a
   shape that growing does not explain."""
-  fresh_flat = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(fresh)[0]}
+  paths, tree = jax.tree_util.tree_flatten_with_path(fresh)
+  fresh_flat = {jax.tree_util.keystr(p): v for p, v in paths}
   old_flat = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(loaded)[0]}
   extra = sorted(set(old_flat) - set(fresh_flat))
   if extra:
     raise ValueError(f'init_from: the weights have parameters this model lacks: {extra[:5]}')
   unet = dict(model['unet'])
   stem = int(unet['stem'])
-  scene = bool(unet.get('scene_concat', False))
+  scene = models_lib.scene_concat_of(model)
   c_new = _input_channels(unet, scene)
   c_old = _input_channels(unet, scene and 'scene_concat' not in switches)
   new_parts = tuple(NEW_PARTS[s] for s in switches if NEW_PARTS[s])
@@ -84,5 +86,4 @@ def grow_params(fresh, loaded, model: dict, switches):
       else:
         raise ValueError(f'init_from: {key} has shape {w.shape} in the weights and {f.shape} here')
     out[key] = w.astype(f.dtype)
-  paths, tree = jax.tree_util.tree_flatten_with_path(fresh)
   return tree.unflatten([out[jax.tree_util.keystr(p)] for p, _ in paths])
