@@ -14,8 +14,9 @@ optimiser can freeze or re-weight them with optax.multi_transform):
     models.align_apply(pp, x0, xi, prompt) -> z_align [B, Na, D]        (Na = V*h*w)
     models.mask_logits(pp, z_align) -> f32 [B, V, h, w]
     models.unet_apply(pp, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
-                      drop=None, train=False, rng=None, scene=None) -> f32 [B, V, H, W, 3]
-        (scene = Condition.scene: the goal-scene planes, needed with unet.scene_concat)
+                      drop=None, train=False, rng=None, scene=None, start=None) -> f32 [B, V, H, W, 3]
+        (scene = Condition.scene: the goal-scene planes, needed with unet.scene_concat;
+         start = Condition.start: x_0's planes, needed with unet.start_concat)
 Policy and baseline (separate trees):
     models.policy_apply(params['policy'], obs, subgoal) -> logits dict
     models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
@@ -77,6 +78,7 @@ class EpisodeContext:
   prompt_tokens: jax.Array  # [B, L', D]
   prompt_mask: jax.Array    # bool [B, L']
   scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
+  start: jax.Array | None = None   # f32 [B, V, H, W, 3] x_0 in [-1, 1] (unet.start_concat), else None
 
 
 @struct.dataclass
@@ -85,6 +87,8 @@ class Condition:
   prompt_tokens: jax.Array  # [B, L', D]
   prompt_mask: jax.Array    # bool [B, L']
   scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
+  start: jax.Array | None = None   # f32 [B, V, H, W, 3] x_0 in [-1, 1] (unet.start_concat); zeros where
+                                   # S is not run (condition_without_align); else None
 
 
 class Planner(nn.Module):
@@ -106,12 +110,14 @@ class Planner(nn.Module):
                                            c.align.cross_depth, c.heads, dt)
     self.mask_head = mask_head.MaskHead(nv, patches, c.mask_head.hidden, dt)
     u = c.unet
-    # model_option: configs saved before unet.spatial_align / attn_pos / scene_concat existed mean off.
+    # model_option: configs saved before unet.spatial_align / attn_pos / scene_concat / start_concat
+    # existed mean off.
     self.unet = unet.UNet(u.base, tuple(u.mults), u.num_res, tuple(u.attn_levels), u.heads, nv,
                           u.frame_concat, u.stem, dt,
                           align_grid=patches if model_option(c, 'unet.spatial_align') else (),
                           attn_pos=bool(model_option(c, 'unet.attn_pos')),
-                          scene_concat=scene_concat_of(c))
+                          scene_concat=scene_concat_of(c),
+                          start_concat=bool(model_option(c, 'unet.start_concat')))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -130,7 +136,7 @@ class Planner(nn.Module):
   def mask_logits(self, z_align):
     return self.mask_head(z_align)
 
-  def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None):
+  def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
     chex.assert_shape(drop, (b, len(guidance.COND_NAMES)))
     seg = self.context_segment.astype(z_align.dtype)
@@ -142,8 +148,12 @@ class Planner(nn.Module):
       if scene is None:
         raise ValueError('unet.scene_concat=True: E needs the goal-scene planes (Condition.scene)')
       scene = jnp.where(drop[:, 2, None, None, None, None], 0.0, scene)   # part of the prompt
+    if self.unet.start_concat:
+      if start is None:
+        raise ValueError('unet.start_concat=True: E needs x_0 (Condition.start)')
+      start = jnp.where(drop[:, 1, None, None, None, None], 0.0, start)   # what S reads beside x_i
     return self.unet(x_t, t, layers.to_unit_range(cond_frame), ctx, ctx_mask, direction, drop[:, 0], spatial,
-                     scene if self.unet.scene_concat else None)
+                     scene if self.unet.scene_concat else None, start if self.unet.start_concat else None)
 
   def __call__(self, x0, xi, x_t, t, direction, tokens, img_ref, mask, bank_images, bank_mask):
     """Touches every part once (used by init)."""
@@ -151,7 +161,8 @@ class Planner(nn.Module):
     za = self.align_tokens(x0, xi, ptok, pmask)
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
     scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
-    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene)
+    return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
+                                              layers.to_unit_range(x0))
 
 
 TREES = ('planner', 'policy', 'abstract')   # the parameter trees of Models.init
@@ -219,10 +230,15 @@ class Models:
       return None
     return unet.scene_planes(prompt.bank_images, prompt.bank_mask, prompts.SCENE_BANK_INDEX)
 
+  def start(self, x0):
+    """x_0 as the planes E's input takes with unet.start_concat, else None."""
+    return layers.to_unit_range(x0) if start_concat_of(self.cfg) else None
+
   def episode_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
     ptok, pmask = self.encode_prompt(params, prompt)
     v0 = self._apply(params, x0, method=Planner.vision_tokens)
-    return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask, scene=self.scene(prompt))
+    return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask, scene=self.scene(prompt),
+                          start=self.start(x0))
 
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:
@@ -231,12 +247,12 @@ class Models:
     if context is None:
       ptok, pmask = self.encode_prompt(params, prompt)
       za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
-      scene = self.scene(prompt)
+      scene, start = self.scene(prompt), self.start(x0)
     else:
-      ptok, pmask, scene = context.prompt_tokens, context.prompt_mask, context.scene
+      ptok, pmask, scene, start = context.prompt_tokens, context.prompt_mask, context.scene, context.start
       chex.assert_axis_dimension(context.v0, 0, xi.shape[0])
       za = self._apply(params, context.v0, xi, ptok, pmask, method=Planner.align_from_reference)
-    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene)
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene, start=start)
 
   def condition_without_align(self, params, xi, prompt: Prompt | None,
                               context: EpisodeContext | None = None) -> Condition:
@@ -250,7 +266,8 @@ class Models:
     c = self.cfg
     h, w = vision.patch_grid(c.height, c.width, c.vision.patch)
     za = jnp.zeros((xi.shape[0], len(c.views) * h * w, c.token_width), layers.compute_dtype(c.dtype))
-    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene)
+    start = jnp.zeros(xi.shape, jnp.float32) if start_concat_of(c) else None   # x_0 is S's input
+    return Condition(z_align=za, prompt_tokens=ptok, prompt_mask=pmask, scene=scene, start=start)
 
   def align_apply(self, params, x0, xi, prompt: Prompt):
     return self.condition(params, x0, xi, prompt).z_align
@@ -259,7 +276,7 @@ class Models:
     return self._apply(params, z_align, method=Planner.mask_logits)
 
   def unet_apply(self, params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction,
-                 drop=None, train: bool = False, rng=None, scene=None):
+                 drop=None, train: bool = False, rng=None, scene=None, start=None):
     b = x_t.shape[0]
     if drop is None:
       if train:
@@ -270,7 +287,7 @@ class Models:
         drop = jnp.zeros((b, len(guidance.COND_NAMES)), bool)
     direction = jnp.broadcast_to(jnp.asarray(direction, jnp.int32), (b,))
     return self._apply(params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction, drop,
-                       scene, method=Planner.denoise)
+                       scene, start, method=Planner.denoise)
 
   def denoiser(self, params, cond: Condition, cond_frame, direction=0):
     """model_fn(x_t, t, drop) for guidance.guided: the conditions tiled to the guided batch size."""
@@ -281,7 +298,7 @@ class Models:
       tile = lambda a: None if a is None else jnp.concatenate([a] * reps, 0)
       return self.unet_apply(params, x_t, t, tile(cond_frame), tile(cond.z_align), tile(cond.prompt_tokens),
                              tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop,
-                             scene=tile(cond.scene))
+                             scene=tile(cond.scene), start=tile(cond.start))
     return fn
 
   # ----- policy and baseline -----
@@ -316,6 +333,7 @@ def to_uint8(images):
 # first, so weights saved before a switch existed match a config with that switch off.
 ABSENT_MEANS = {
     'unet.spatial_align': False, 'unet.attn_pos': False, 'unet.scene_concat': False,
+    'unet.start_concat': False,
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False}
 
@@ -340,6 +358,11 @@ def fill_absent(model: dict) -> dict:
 def scene_concat_of(cfg) -> bool:
   """cfg.unet.scene_concat; False for configs saved before the key existed."""
   return bool(model_option(cfg, 'unet.scene_concat'))
+
+
+def start_concat_of(cfg) -> bool:
+  """cfg.unet.start_concat; False for configs saved before the key existed."""
+  return bool(model_option(cfg, 'unet.start_concat'))
 
 
 def prompt_image_grid(cfg) -> tuple:

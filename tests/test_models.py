@@ -78,16 +78,16 @@ def forward_all(m, params, data, prompt, t, x_t):
   return {'z_align': cond.z_align, 'prompt_tokens': cond.prompt_tokens,
           'mask': m.mask_logits(pp, cond.z_align),
           'unet': m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                               scene=cond.scene),
+                               scene=cond.scene, start=cond.start),
           'policy': m.policy_apply(params['policy'], data['xi'], data['xnext']),
           'abstract': m.abstract_apply(params['abstract'], data['xi'], prompt)}
 
 
 def unet_out(m, pp, data, prompt, x_t, t, drop=None):
-  """E's forward output with S's condition (and the goal-scene planes, when the config has them)."""
+  """E's forward output with S's condition (and the goal-scene and x_0 planes, when the config has them)."""
   cond = m.condition(pp, data['x0'], data['xi'], prompt)
   return m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                      drop=drop, scene=cond.scene)
+                      drop=drop, scene=cond.scene, start=cond.start)
 
 
 @pytest.fixture(scope='module')
@@ -627,17 +627,54 @@ def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
   assert models_lib.make_models(c).scene(prompt) is None
 
 
+def test_start_concat_is_pixel_aligned_part_of_align():
+  """unet.start_concat: x_0 joins E's input after the scene, so a change of x_0 at some pixels moves E's
+  output there, and nowhere else much; dropping 'align' removes x_0 altogether (S is x_0's other way in);
+  the episode context and the SuSIE-style condition (zeros: S is not run) carry its planes; an absent key
+  means off."""
+  from cotdiff_jax.nn import unet as unet_lib
+  c = tiny_cfg(start_concat=True)
+  m = models_lib.make_models(c)
+  pp = random_params(m, jax.random.PRNGKey(7))['planner']
+  stem = c.unet.stem
+  assert pp['unet']['conv_in']['kernel'].shape[2] == (
+      3 + 3 + unet_lib.SCENE_CHANNELS + unet_lib.START_CHANNELS) * stem * stem
+  data, prompt = batch(jax.random.PRNGKey(8))
+  x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
+  t = jnp.array([3, 17])
+  run = jax.jit(lambda d, drop: unet_out(m, pp, d, prompt=prompt, x_t=x_t, t=t, drop=drop))
+  keep = jnp.zeros((B, 3), bool)
+  ref = run(data, keep)
+  moved = dict(data, x0=data['x0'].at[:, 0, 0:4, 20:28].set(255 - data['x0'][:, 0, 0:4, 20:28]))
+  delta = np.abs(np.asarray(run(moved, keep) - ref))[:, 0].mean(-1)
+  near, far = delta[:, 0:4, 20:28].mean(), delta[:, 10:, 0:10].mean()
+  assert near > 5 * far, (near, far)
+  drop_align = keep.at[:, 1].set(True)
+  np.testing.assert_allclose(run(moved, drop_align), run(data, drop_align), atol=1e-6)
+  ctx = m.episode_context(pp, data['x0'], prompt)
+  np.testing.assert_allclose(m.condition(pp, None, data['xi'], None, ctx).start,
+                             np.asarray(data['x0'], np.float32) / 127.5 - 1.0, atol=1e-6)
+  blind = m.condition_without_align(pp, data['xi'], prompt, ctx).start
+  assert blind.shape == (B, 2, 16, 32, unet_lib.START_CHANNELS) and not np.asarray(blind).any()
+  del c.unet['start_concat']
+  validate_model_config(c)
+  assert models_lib.make_models(c).start(data['x0']) is None
+  off = jax.eval_shape(models_lib.make_models(c).init, jax.random.PRNGKey(0))['planner']
+  assert off['unet']['conv_in']['kernel'].shape[2] == (3 + 3 + unet_lib.SCENE_CHANNELS) * stem * stem
+
+
 def test_grown_weights_compute_what_the_old_model_did():
-  """train/grow: weights trained without attn_pos and scene_concat, grown into a model with both on,
-  give the old model's output exactly (new parts start inert); a shape growing does not explain is
-  refused."""
+  """train/grow: weights trained without some inert switches, grown into a model with them on, give the
+  old model's output exactly (new parts start inert; the old x_0 channels move behind the new scene
+  channels); a shape growing does not explain is refused."""
   from cotdiff_jax.train import grow
-  old_cfg = tiny_cfg(scene_concat=False)
-  new_cfg = tiny_cfg(attn_pos=True, scene_concat=True)
+  old_on, new_on = ('start_concat',), ('attn_pos', 'scene_concat', 'start_concat')
+  switches_of = lambda on: {s: s in on for s in grow.GROWABLE}
+  old_cfg, new_cfg = tiny_cfg(**switches_of(old_on)), tiny_cfg(**switches_of(new_on))
   old_m, new_m = models_lib.make_models(old_cfg), models_lib.make_models(new_cfg)
   old_pp = random_params(old_m, jax.random.PRNGKey(11))['planner']
   switches = grow.grown_switches(old_cfg.to_dict(), new_cfg.to_dict())
-  assert switches == ('attn_pos', 'scene_concat')
+  assert switches == tuple(s for s in new_on if s not in old_on)
   assert grow.grown_switches(new_cfg.to_dict(), old_cfg.to_dict()) == ()
   fresh = new_m.init(jax.random.PRNGKey(0), trees=('planner',))['planner']
   loaded = jax.tree.map(np.asarray, old_pp)

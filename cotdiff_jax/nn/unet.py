@@ -37,6 +37,11 @@ pooled tokens, and four ways of adding "where" to those paths gave nothing at ti
 sessions 10 and 19). With the switch on, the scene image and a presence plane (4 channels; zeros for
 prompts without a scene) join x_t and the frame along channels, pixel-aligned like the frame. It is part
 of the prompt: dropping 'prompt' for guidance zeroes it. An absent key means off.
+Start concat (cfg.unet.start_concat): x_0, the episode's first frame, joins the input the same way (3
+channels, after the scene's). rearrange_then_restore's restore half must put objects back where x_0 has
+them, and the goal scene shows only the rearranged layout; S reads x_0, but only as tokens. x_0 is what S
+reads beside x_i, so dropping 'align' for guidance zeroes it too (the SuSIE rows, which never see S, never
+see x_0). An absent key means off.
 A learned null token is always visible in the context, so dropping every condition leaves attention
 well defined (the unconditional branch of guidance).
 """
@@ -52,6 +57,7 @@ from cotdiff_jax.nn import layers
 
 
 SCENE_CHANNELS = 4   # the goal scene's RGB in [-1, 1], then 1 where the prompt has a scene
+START_CHANNELS = 3   # x_0's RGB in [-1, 1]
 
 
 def scene_planes(bank_images, bank_mask, scene_index: int = 0):
@@ -143,13 +149,15 @@ class UNet(nn.Module):
   align_grid: tuple = ()      # (h, w) patch grid of z_align: spatial align on; () = off
   attn_pos: bool = False      # attention tokens know their pixel's position (AttnBlock.pos)
   scene_concat: bool = False  # the goal scene's planes [B, V, H, W, SCENE_CHANNELS] join the input
+  start_concat: bool = False  # x_0 [B, V, H, W, START_CHANNELS] joins the input, after the scene
 
   @nn.compact
   def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None,
-               scene=None):
+               scene=None, start=None):
     """spatial: [B, V*h*w, D] per-patch tokens (z_align with its drop applied), used when align_grid.
     scene: [B, V, H, W, SCENE_CHANNELS] goal-scene planes (scene_planes, its drop applied), used when
-    scene_concat."""
+    scene_concat. start: [B, V, H, W, START_CHANNELS] x_0 in [-1, 1] (its drop applied), used when
+    start_concat."""
     chex.assert_rank(x_t, 5)
     b, v, hh, ww, c = x_t.shape
     chex.assert_equal(v, self.num_views)
@@ -163,6 +171,9 @@ class UNet(nn.Module):
     if self.scene_concat:
       chex.assert_shape(scene, (b, v, hh, ww, SCENE_CHANNELS))
       inp = jnp.concatenate([inp, scene.astype(self.dtype)], -1)
+    if self.start_concat:
+      chex.assert_shape(start, (b, v, hh, ww, START_CHANNELS))
+      inp = jnp.concatenate([inp, start.astype(self.dtype)], -1)
     h = space_to_depth(inp.reshape(b * v, hh, ww, inp.shape[-1]), self.stem)
 
     tdim = 4 * self.base

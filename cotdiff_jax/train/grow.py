@@ -1,7 +1,8 @@
 """Continue trained weights with an inert addition switched on (train config init_from).
 
 Some model switches add parts that start as the model without them: `unet.attn_pos` adds a zero-
-initialised projection, `unet.scene_concat` adds input channels to E's first convolution. Weights
+initialised projection, `unet.scene_concat` and `unet.start_concat` add input channels to E's first
+convolution. Weights
 trained without such a switch can go on training with it: every old parameter keeps its value, new
 parameters keep their fresh (zero) initialisation, and the new input channels of `conv_in` get zero
 weights, so the grown model computes exactly what the old one did until training moves it (a test
@@ -20,9 +21,10 @@ from cotdiff_jax import models as models_lib
 from cotdiff_jax.nn import unet as unet_lib
 
 # Switches (under model_config.unet) that add only parts that start inert.
-GROWABLE = ('attn_pos', 'scene_concat')
-# The parameters each switch adds (by module name), zero-initialised; scene_concat only widens conv_in.
-NEW_PARTS = {'attn_pos': "['pos_in']", 'scene_concat': None}
+GROWABLE = ('attn_pos', 'scene_concat', 'start_concat')
+# The parameters each switch adds (by module name), zero-initialised; the concat switches only widen
+# conv_in.
+NEW_PARTS = {'attn_pos': "['pos_in']", 'scene_concat': None, 'start_concat': None}
 
 
 def grown_switches(old_model: dict, new_model: dict) -> tuple[str, ...]:
@@ -39,18 +41,36 @@ def without_grown(model: dict, switches) -> dict:
   return dict(model, unet=unet)
 
 
-def _input_channels(unet: dict, scene: bool) -> int:
-  ch = 3 + (3 if unet['frame_concat'] else 0)
-  return ch + (unet_lib.SCENE_CHANNELS if scene else 0)
+def _input_groups(unet: dict, switches_on) -> list[tuple[str, int]]:
+  """E's input channel groups in UNet's concatenation order, as (name, width): the noisy target, the
+  frame (frame_concat), the scene planes, x_0 (the concat switches in switches_on)."""
+  groups = [('x_t', 3)] + ([('frame', 3)] if unet['frame_concat'] else [])
+  if 'scene_concat' in switches_on:
+    groups.append(('scene_concat', unet_lib.SCENE_CHANNELS))
+  if 'start_concat' in switches_on:
+    groups.append(('start_concat', unet_lib.START_CHANNELS))
+  return groups
 
 
-def _embed_conv_in(old: np.ndarray, new_shape, stem: int, c_old: int, c_new: int) -> np.ndarray:
+def _offsets(groups) -> dict[str, tuple[int, int]]:
+  out, at = {}, 0
+  for name, width in groups:
+    out[name] = (at, width)
+    at += width
+  return out
+
+
+def _embed_conv_in(old: np.ndarray, new_shape, stem: int, old_groups, new_groups) -> np.ndarray:
   """conv_in's kernel [3, 3, stem^2 * c_old, out] placed into [3, 3, stem^2 * c_new, out]: space_to_depth
-  orders input channels as (sub-pixel k, channel c) -> k * c + c, and the old channels are a prefix of the
-  new ones at every sub-pixel; the rest are zero."""
+  orders input channels as (sub-pixel k, channel c) -> k * C + c, so each old group goes to its place
+  among the new groups at every sub-pixel; the new groups' weights are zero."""
+  c_old, c_new = sum(w for _, w in old_groups), sum(w for _, w in new_groups)
+  at_new = _offsets(new_groups)
   out = np.zeros(new_shape, old.dtype)
   for k in range(stem * stem):
-    out[:, :, k * c_new:k * c_new + c_old] = old[:, :, k * c_old:(k + 1) * c_old]
+    for name, (o, w) in _offsets(old_groups).items():
+      n = at_new[name][0]
+      out[:, :, k * c_new + n:k * c_new + n + w] = old[:, :, k * c_old + o:k * c_old + o + w]
   return out
 
 
@@ -67,9 +87,10 @@ def grow_params(fresh, loaded, model: dict, switches):
     raise ValueError(f'init_from: the weights have parameters this model lacks: {extra[:5]}')
   unet = dict(model['unet'])
   stem = int(unet['stem'])
-  scene = models_lib.scene_concat_of(model)
-  c_new = _input_channels(unet, scene)
-  c_old = _input_channels(unet, scene and 'scene_concat' not in switches)
+  concat_on = {s for s in ('scene_concat', 'start_concat') if models_lib.model_option(model, f'unet.{s}')}
+  new_groups = _input_groups(unet, concat_on)
+  old_groups = _input_groups(unet, concat_on - set(switches))
+  c_new, c_old = sum(w for _, w in new_groups), sum(w for _, w in old_groups)
   new_parts = tuple(NEW_PARTS[s] for s in switches if NEW_PARTS[s])
   out = {}
   for key, f in fresh_flat.items():
@@ -80,9 +101,9 @@ def grow_params(fresh, loaded, model: dict, switches):
       continue
     w = np.asarray(old_flat[key])
     if w.shape != f.shape:
-      if key.endswith("['conv_in']['kernel']") and 'scene_concat' in switches \
+      if key.endswith("['conv_in']['kernel']") and c_old != c_new \
           and w.shape[2] == stem * stem * c_old and f.shape[2] == stem * stem * c_new:
-        w = _embed_conv_in(w, f.shape, stem, c_old, c_new)
+        w = _embed_conv_in(w, f.shape, stem, old_groups, new_groups)
       else:
         raise ValueError(f'init_from: {key} has shape {w.shape} in the weights and {f.shape} here')
     out[key] = w.astype(f.dtype)

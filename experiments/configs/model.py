@@ -46,7 +46,11 @@ def _base() -> ml_collections.ConfigDict:
       # observation) joins E's input channels beside x_t and the frame (nn/unet.py says why). On by
       # default since session 20 (tiny rearrange 52.0% against 5.7% without, docs/training.md); False is
       # the paper's E (frame and noise only). An absent key (configs saved before it) means off.
-      scene_concat=True))
+      scene_concat=True,
+      # start_concat: x_0 (the episode's first frame) joins E's input after the scene, so the restore
+      # half of rearrange_then_restore can read where objects started (nn/unet.py). Off until an A/B
+      # says otherwise (docs/training.md, session 21). An absent key means off.
+      start_concat=False))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
@@ -174,6 +178,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('unet.attn_pos', u.attn_pos, 'True or False')
   if not isinstance(u.get('scene_concat', False), bool):
     bad('unet.scene_concat', u.scene_concat, 'True or False')
+  if not isinstance(u.get('start_concat', False), bool):
+    bad('unet.start_concat', u.start_concat, 'True or False')
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion

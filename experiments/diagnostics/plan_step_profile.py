@@ -23,7 +23,7 @@ pol = jax.jit(lambda p, a, b: models.policy_apply(p, a, b))
 cnd = cond(pp, img, img, prompt)
 def unet(p, x, cf, cn):
   return models.unet_apply(p, x, jnp.full((B,), 500), cf, cn.z_align, cn.prompt_tokens, cn.prompt_mask, 0,
-                           scene=cn.scene)
+                           scene=cn.scene, start=cn.start)
 un = jax.jit(unet)
 x = jnp.zeros(img.shape, jnp.float32)
 from cotdiff_jax.models import Planner
