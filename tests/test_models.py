@@ -194,9 +194,9 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
 
 
 def test_frame_concat_switch_changes_input_channels_only():
-  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True, scene_concat=False)).init_planner,
+  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True, scene_concat=False, start_concat=False)).init_planner,
                       jax.random.PRNGKey(0))
-  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False, scene_concat=False)).init_planner,
+  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False, scene_concat=False, start_concat=False)).init_planner,
                        jax.random.PRNGKey(0))
   flat_on = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(on)[0]}
   flat_off = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(off)[0]}
@@ -589,9 +589,7 @@ def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
   planes whatever its bank's slot 0 holds; the episode context carries the same planes; an absent key
   means off (3 + 3 input channels, not 3 + 3 + 4)."""
   from cotdiff_jax.nn import unet as unet_lib
-  c = tiny_cfg()
-  c.unet.scene_concat = True
-  validate_model_config(c)
+  c = tiny_cfg(scene_concat=True, start_concat=False)
   m = models_lib.make_models(c)
   pp = random_params(m, jax.random.PRNGKey(7))['planner']
   stem = c.unet.stem

@@ -306,11 +306,12 @@ def test_on_device_source_flags_the_push_tasks():
   assert src.pushes == [False, True, True]
 
 
-def test_init_from_grows_released_weights_into_scene_concat(tmp_path):
-  """init_from with unet.scene_concat switched on: the old weights load (conv_in widened), the notes say
-  what grew; a switch that is not growable (another width) is still refused."""
+def test_init_from_grows_released_weights_into_the_default_concats(tmp_path):
+  """init_from over weights without unet.scene_concat and start_concat, into a config with both on (the
+  defaults): the old weights load (conv_in widened), the notes say what grew; a switch that is not
+  growable (another width) is still refused."""
   old = tiny(tmp_path / 'a')
-  old.model.unet.scene_concat = False
+  old.model.unet.scene_concat = old.model.unet.start_concat = False
   models_old = models_lib.make_models(T.resolve(old))
   # Shapes only (an init compile per tree is this file's cost in CI); values that differ per leaf.
   shapes = jax.eval_shape(lambda: stages.init_params(models_old, jax.random.key(3), 'diffusion'))
@@ -320,16 +321,16 @@ def test_init_from_grows_released_weights_into_scene_concat(tmp_path):
   release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype='float32')
   c = tiny(tmp_path / 'b')
   c.init_from = str(tmp_path / 'rel')
-  c.model.unet.scene_concat = True
+  assert c.model.unet.scene_concat and c.model.unet.start_concat
   model_cfg = T.resolve(c)
   models = models_lib.make_models(model_cfg)
   meta = loop.stage_meta(c, 'diffusion', model_cfg, c.per_device_batch)
   grown, _, notes = loop.init_stage_params(c, 'diffusion', models, model_cfg, meta)
-  assert notes['init_from_grown'] == ['scene_concat']
+  assert notes['init_from_grown'] == ['scene_concat', 'start_concat']
   flat_old = dict(jax.tree_util.tree_flatten_with_path(params)[0])
   for path, w in jax.tree_util.tree_flatten_with_path(grown)[0]:
     if jax.tree_util.keystr(path) == "['unet']['conv_in']['kernel']":
-      assert w.shape[2] == flat_old[path].shape[2] + 4 * model_cfg.unet.stem ** 2
+      assert w.shape[2] == flat_old[path].shape[2] + (4 + 3) * model_cfg.unet.stem ** 2
     else:
       np.testing.assert_array_equal(w, flat_old[path])
   d = tiny(tmp_path / 'd')

@@ -48,9 +48,10 @@ def _base() -> ml_collections.ConfigDict:
       # the paper's E (frame and noise only). An absent key (configs saved before it) means off.
       scene_concat=True,
       # start_concat: x_0 (the episode's first frame) joins E's input after the scene, so the restore
-      # half of rearrange_then_restore can read where objects started (nn/unet.py). Off until an A/B
-      # says otherwise (docs/training.md, session 21). An absent key means off.
-      start_concat=False))
+      # half of rearrange_then_restore can read where objects started (nn/unet.py). On by default since
+      # session 21 (tiny rearrange_then_restore 21.3% against 3.7% without, docs/training.md); our
+      # addition, like scene_concat. An absent key (configs saved before it) means off.
+      start_concat=True))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
