@@ -583,31 +583,40 @@ def test_attn_pos_planner_runs_and_validates():
   assert not any('pos_in' in '/'.join(map(str, k)) for k, _ in jax.tree_util.tree_flatten_with_path(off)[0])
 
 
+def concat_case(**unet):
+  """A tiny planner with the given unet switches, random weights, a batch, a prompt and noisy inputs."""
+  m = models_lib.make_models(tiny_cfg(**unet))
+  pp = random_params(m, jax.random.PRNGKey(7))['planner']
+  data, prompt = batch(jax.random.PRNGKey(8))
+  return m, pp, data, prompt, jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3)), jnp.array([3, 17])
+
+
+def repaint_patch(images):
+  """images u8 [B, V, H, W, 3] with the top view inverted at rows 0-3, cols 20-27 only."""
+  return images.at[:, 0, 0:4, 20:28].set(255 - images[:, 0, 0:4, 20:28])
+
+
+def assert_moves_locally(out, ref):
+  """E's output moved by a repaint_patch input change: near the patch much more than far from it (the
+  token paths see the change too, pooled, so far pixels move a little)."""
+  delta = np.abs(np.asarray(out - ref))[:, 0].mean(-1)
+  near, far = delta[:, 0:4, 20:28].mean(), delta[:, 10:, 0:10].mean()
+  assert near > 5 * far, (near, far)
+
+
 def test_scene_concat_is_pixel_aligned_part_of_the_prompt():
   """unet.scene_concat: the goal scene joins E's input, so a change of the scene at some pixels moves E's
   output there, and nowhere else much; dropping 'prompt' removes it; a prompt without a scene gives zero
   planes whatever its bank's slot 0 holds; the episode context carries the same planes; an absent key
   means off (3 + 3 input channels, not 3 + 3 + 4)."""
   from cotdiff_jax.nn import unet as unet_lib
-  c = tiny_cfg(scene_concat=True, start_concat=False)
-  m = models_lib.make_models(c)
-  pp = random_params(m, jax.random.PRNGKey(7))['planner']
-  stem = c.unet.stem
+  m, pp, data, prompt, x_t, t = concat_case(scene_concat=True, start_concat=False)
+  c, stem = m.cfg, m.cfg.unet.stem
   assert pp['unet']['conv_in']['kernel'].shape[2] == (3 + 3 + unet_lib.SCENE_CHANNELS) * stem * stem
-  data, prompt = batch(jax.random.PRNGKey(8))
-  x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
-  t = jnp.array([3, 17])
-
   run = jax.jit(lambda pr, drop: unet_out(m, pp, data, prompt=pr, x_t=x_t, t=t, drop=drop))
   keep = jnp.zeros((B, 3), bool)
-  ref = run(prompt, keep)
-  # Repaint the scene's top view at rows 0-3, cols 20-27 only. The prompt's image tokens see the change
-  # too (pooled over the image), so the far pixels move a little; the near ones must move much more.
-  bank = prompt.bank_images.at[:, 0, 0, 0:4, 20:28].set(255 - prompt.bank_images[:, 0, 0, 0:4, 20:28])
-  moved = prompt.replace(bank_images=bank)
-  delta = np.abs(np.asarray(run(moved, keep) - ref))[:, 0].mean(-1)
-  near, far = delta[:, 0:4, 20:28].mean(), delta[:, 10:, 0:10].mean()
-  assert near > 5 * far, (near, far)
+  moved = prompt.replace(bank_images=prompt.bank_images.at[:, 0].set(repaint_patch(prompt.bank_images[:, 0])))
+  assert_moves_locally(run(moved, keep), run(prompt, keep))
   # S reads the prompt too, so z_align changes with it: drop both to see that the planes drop with 'prompt'.
   drop_prompt = keep.at[:, 1:].set(True)
   np.testing.assert_allclose(run(moved, drop_prompt), run(prompt, drop_prompt), atol=1e-6)
@@ -631,22 +640,14 @@ def test_start_concat_is_pixel_aligned_part_of_align():
   the episode context and the SuSIE-style condition (zeros: S is not run) carry its planes; an absent key
   means off."""
   from cotdiff_jax.nn import unet as unet_lib
-  c = tiny_cfg(start_concat=True)
-  m = models_lib.make_models(c)
-  pp = random_params(m, jax.random.PRNGKey(7))['planner']
-  stem = c.unet.stem
+  m, pp, data, prompt, x_t, t = concat_case(start_concat=True)
+  c, stem = m.cfg, m.cfg.unet.stem
   assert pp['unet']['conv_in']['kernel'].shape[2] == (
       3 + 3 + unet_lib.SCENE_CHANNELS + unet_lib.START_CHANNELS) * stem * stem
-  data, prompt = batch(jax.random.PRNGKey(8))
-  x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
-  t = jnp.array([3, 17])
   run = jax.jit(lambda d, drop: unet_out(m, pp, d, prompt=prompt, x_t=x_t, t=t, drop=drop))
   keep = jnp.zeros((B, 3), bool)
-  ref = run(data, keep)
-  moved = dict(data, x0=data['x0'].at[:, 0, 0:4, 20:28].set(255 - data['x0'][:, 0, 0:4, 20:28]))
-  delta = np.abs(np.asarray(run(moved, keep) - ref))[:, 0].mean(-1)
-  near, far = delta[:, 0:4, 20:28].mean(), delta[:, 10:, 0:10].mean()
-  assert near > 5 * far, (near, far)
+  moved = dict(data, x0=repaint_patch(data['x0']))
+  assert_moves_locally(run(moved, keep), run(data, keep))
   drop_align = keep.at[:, 1].set(True)
   np.testing.assert_allclose(run(moved, drop_align), run(data, drop_align), atol=1e-6)
   ctx = m.episode_context(pp, data['x0'], prompt)
