@@ -49,8 +49,9 @@ def _base() -> ml_collections.ConfigDict:
       scene_concat=True,
       # start_concat: x_0 (the episode's first frame) joins E's input after the scene, so the restore
       # half of rearrange_then_restore can read where objects started (nn/unet.py). On by default since
-      # session 21 (tiny rearrange_then_restore 21.3% against 3.7% without, docs/training.md); our
-      # addition, like scene_concat. An absent key (configs saved before it) means off.
+      # session 21 (tiny rearrange_then_restore 15.7% against 2.0% without, rearrange 46.3 against 49.7,
+      # trained on both; docs/training.md); our addition, like scene_concat. An absent key (configs
+      # saved before it) means off.
       start_concat=True))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
