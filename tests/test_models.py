@@ -157,7 +157,7 @@ def test_gradients_reach_every_parameter(setup):
     l_mask, _ = losses.mask_loss(m.mask_logits(pp, cond.z_align), change, m.cfg.vision.patch)
     # One UNet call covers both directions (one example each), so both direction embeddings train.
     out = m.unet_apply(pp, x_t, jnp.array([2, 11]), data['xi'], cond.z_align, cond.prompt_tokens,
-                       cond.prompt_mask, jnp.array([0, 1]), scene=cond.scene)
+                       cond.prompt_mask, jnp.array([0, 1]), scene=cond.scene, start=cond.start)
     l_pol, _ = m.policy_loss(m.policy_apply(p['policy'], data['xi'], data['xnext']), action, sym)
     l_abs, _ = m.policy_loss(m.abstract_apply(p['abstract'], data['xi'], prompt), action, sym)
     return jnp.mean((out - x_t) ** 2) + l_mask + l_pol + l_abs
@@ -182,7 +182,7 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
     pr1 = jax.tree_util.tree_map(add, pr)
     cond = m.condition(pp, add(x0), add(xi), pr1)
     out = m.unet_apply(pp, add(xt), add(tt), add(xi), cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                       scene=cond.scene)
+                       scene=cond.scene, start=cond.start)
     return cond.z_align[0], out[0]
 
   one = [single(data['x0'][i], data['xi'][i], jax.tree_util.tree_map(lambda a: a[i], prompt), t[i], x_t[i])
@@ -237,7 +237,8 @@ def test_guided_unet_weight_one_equals_conditional(setup, outputs):
   m, params = setup
   pp = params['planner']
   _, (data, prompt, t, x_t), ref = outputs
-  cond = models_lib.Condition(ref['z_align'], ref['prompt_tokens'], prompt.mask, m.scene(prompt))
+  cond = models_lib.Condition(ref['z_align'], ref['prompt_tokens'], prompt.mask, m.scene(prompt),
+                              m.start(data['x0']))
   pats = guidance.drop_patterns(m.cfg.diffusion.guidance_levels)
 
   @jax.jit
@@ -531,7 +532,7 @@ def test_spatial_align_lands_on_its_patch_and_drops_with_align():
   x_t = jax.random.normal(jax.random.PRNGKey(9), (B, 2, 16, 32, 3))
   t = jnp.array([3, 17])
   run = jax.jit(lambda za, drop: m.unet_apply(pp, x_t, t, data['xi'], za, cond.prompt_tokens, cond.prompt_mask,
-                                              0, drop=drop, scene=cond.scene))
+                                              0, drop=drop, scene=cond.scene, start=cond.start))
   keep = jnp.zeros((B, 3), bool)
   ref = run(cond.z_align, keep)
   # Patch (row 0, col 1) of the top view covers pixels [0:4, 4:8] (patch 4).
