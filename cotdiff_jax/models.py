@@ -17,6 +17,8 @@ optimiser can freeze or re-weight them with optax.multi_transform):
                       drop=None, train=False, rng=None, scene=None, start=None) -> f32 [B, V, H, W, 3]
         (scene = Condition.scene: the goal-scene planes, needed with unet.scene_concat;
          start = Condition.start: x_0's planes, needed with unet.start_concat)
+    models.unet_cond(pp, x_t, t, cond_frame, cond, direction, drop=None, ...): the same under a
+        Condition, passing every plane it carries
 Policy and baseline (separate trees):
     models.policy_apply(params['policy'], obs, subgoal) -> logits dict
     models.abstract_apply(params['abstract'], obs, prompt) -> logits dict
@@ -289,16 +291,22 @@ class Models:
     return self._apply(params, x_t, t, cond_frame, z_align, prompt_tokens, prompt_mask, direction, drop,
                        scene, start, method=Planner.denoise)
 
+  def unet_cond(self, params, x_t, t, cond_frame, cond: Condition, direction, drop=None, train: bool = False,
+                rng=None):
+    """unet_apply under a Condition: its tokens and every input plane it carries (scene, x_0), so a
+    caller cannot leave one of the concat switches' planes behind."""
+    return self.unet_apply(params, x_t, t, cond_frame, cond.z_align, cond.prompt_tokens, cond.prompt_mask,
+                           direction, drop, train, rng, scene=cond.scene, start=cond.start)
+
   def denoiser(self, params, cond: Condition, cond_frame, direction=0):
     """model_fn(x_t, t, drop) for guidance.guided: the conditions tiled to the guided batch size."""
     b = cond_frame.shape[0]
 
     def fn(x_t, t, drop):
       reps = x_t.shape[0] // b
-      tile = lambda a: None if a is None else jnp.concatenate([a] * reps, 0)
-      return self.unet_apply(params, x_t, t, tile(cond_frame), tile(cond.z_align), tile(cond.prompt_tokens),
-                             tile(cond.prompt_mask), jnp.full((x_t.shape[0],), direction, jnp.int32), drop,
-                             scene=tile(cond.scene), start=tile(cond.start))
+      tile = lambda a: jnp.concatenate([a] * reps, 0)
+      return self.unet_cond(params, x_t, t, tile(cond_frame), jax.tree.map(tile, cond),
+                            jnp.full((x_t.shape[0],), direction, jnp.int32), drop)
     return fn
 
   # ----- policy and baseline -----

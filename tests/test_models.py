@@ -77,8 +77,7 @@ def forward_all(m, params, data, prompt, t, x_t):
   cond = m.condition(pp, data['x0'], data['xi'], prompt)
   return {'z_align': cond.z_align, 'prompt_tokens': cond.prompt_tokens,
           'mask': m.mask_logits(pp, cond.z_align),
-          'unet': m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                               scene=cond.scene, start=cond.start),
+          'unet': m.unet_cond(pp, x_t, t, data['xi'], cond, 0),
           'policy': m.policy_apply(params['policy'], data['xi'], data['xnext']),
           'abstract': m.abstract_apply(params['abstract'], data['xi'], prompt)}
 
@@ -86,8 +85,7 @@ def forward_all(m, params, data, prompt, t, x_t):
 def unet_out(m, pp, data, prompt, x_t, t, drop=None):
   """E's forward output with S's condition (and the goal-scene and x_0 planes, when the config has them)."""
   cond = m.condition(pp, data['x0'], data['xi'], prompt)
-  return m.unet_apply(pp, x_t, t, data['xi'], cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                      drop=drop, scene=cond.scene, start=cond.start)
+  return m.unet_cond(pp, x_t, t, data['xi'], cond, 0, drop=drop)
 
 
 @pytest.fixture(scope='module')
@@ -156,8 +154,7 @@ def test_gradients_reach_every_parameter(setup):
     cond = m.condition(pp, data['x0'], data['xi'], prompt)
     l_mask, _ = losses.mask_loss(m.mask_logits(pp, cond.z_align), change, m.cfg.vision.patch)
     # One UNet call covers both directions (one example each), so both direction embeddings train.
-    out = m.unet_apply(pp, x_t, jnp.array([2, 11]), data['xi'], cond.z_align, cond.prompt_tokens,
-                       cond.prompt_mask, jnp.array([0, 1]), scene=cond.scene, start=cond.start)
+    out = m.unet_cond(pp, x_t, jnp.array([2, 11]), data['xi'], cond, jnp.array([0, 1]))
     l_pol, _ = m.policy_loss(m.policy_apply(p['policy'], data['xi'], data['xnext']), action, sym)
     l_abs, _ = m.policy_loss(m.abstract_apply(p['abstract'], data['xi'], prompt), action, sym)
     return jnp.mean((out - x_t) ** 2) + l_mask + l_pol + l_abs
@@ -181,8 +178,7 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
     add = lambda a: a[None]
     pr1 = jax.tree_util.tree_map(add, pr)
     cond = m.condition(pp, add(x0), add(xi), pr1)
-    out = m.unet_apply(pp, add(xt), add(tt), add(xi), cond.z_align, cond.prompt_tokens, cond.prompt_mask, 0,
-                       scene=cond.scene, start=cond.start)
+    out = m.unet_cond(pp, add(xt), add(tt), add(xi), cond, 0)
     return cond.z_align[0], out[0]
 
   one = [single(data['x0'][i], data['xi'][i], jax.tree_util.tree_map(lambda a: a[i], prompt), t[i], x_t[i])
@@ -194,10 +190,10 @@ def test_jit_and_vmap_agree_with_unbatched(setup, outputs):
 
 
 def test_frame_concat_switch_changes_input_channels_only():
-  on = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=True, scene_concat=False, start_concat=False)).init_planner,
-                      jax.random.PRNGKey(0))
-  off = jax.eval_shape(models_lib.make_models(tiny_cfg(frame_concat=False, scene_concat=False, start_concat=False)).init_planner,
-                       jax.random.PRNGKey(0))
+  planner = lambda frame: models_lib.make_models(
+      tiny_cfg(frame_concat=frame, scene_concat=False, start_concat=False)).init_planner
+  on = jax.eval_shape(planner(True), jax.random.PRNGKey(0))
+  off = jax.eval_shape(planner(False), jax.random.PRNGKey(0))
   flat_on = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(on)[0]}
   flat_off = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(off)[0]}
   assert flat_on.keys() == flat_off.keys()

@@ -35,8 +35,7 @@ def mask_loss(logits, change_mask, patch: int, weight=None):
 def eq2_output(models, params, cond, x_t, t, cond_frame, direction: int, drop=None):
   """E's output for one direction of Eq. 2: noisy x_t, conditioned on cond_frame (x_i forward, x_{i+1}
   backward), one models.Condition for both directions (z_align^i = S(x_0, x_i, P))."""
-  return models.unet_apply(params, x_t, t, cond_frame, cond.z_align, cond.prompt_tokens, cond.prompt_mask,
-                           direction, drop, scene=cond.scene, start=cond.start)
+  return models.unet_cond(params, x_t, t, cond_frame, cond, direction, drop)
 
 
 def weighted_mse(pred, target, weight=None):

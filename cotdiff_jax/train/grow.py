@@ -2,8 +2,8 @@
 
 Some model switches add parts that start as the model without them: `unet.attn_pos` adds a zero-
 initialised projection, `unet.scene_concat` and `unet.start_concat` add input channels to E's first
-convolution. Weights
-trained without such a switch can go on training with it: every old parameter keeps its value, new
+convolution. Weights trained without such a switch can go on training with it: every old parameter
+keeps its value, new
 parameters keep their fresh (zero) initialisation, and the new input channels of `conv_in` get zero
 weights, so the grown model computes exactly what the old one did until training moves it (a test
 checks this). The GPU is lent rarely; growing a released planner costs a continuation, not a run from

@@ -22,8 +22,7 @@ cond = jax.jit(lambda p, a, b, pr: models.condition(p, a, b, pr))
 pol = jax.jit(lambda p, a, b: models.policy_apply(p, a, b))
 cnd = cond(pp, img, img, prompt)
 def unet(p, x, cf, cn):
-  return models.unet_apply(p, x, jnp.full((B,), 500), cf, cn.z_align, cn.prompt_tokens, cn.prompt_mask, 0,
-                           scene=cn.scene, start=cn.start)
+  return models.unet_cond(p, x, jnp.full((B,), 500), cf, cn, 0)
 un = jax.jit(unet)
 x = jnp.zeros(img.shape, jnp.float32)
 from cotdiff_jax.models import Planner
