@@ -147,7 +147,8 @@ def _env_fns(env):
   step = jax.jit(jax.vmap(env.step))
   obj_pos = jax.jit(lambda states: jax.vmap(env.obj_state)(states).pos)
   oracle = jax.jit(jax.vmap(lambda s: env.task.oracle(s.spec, env.obj_state(s), s.progress)))
-  return reset, step, obj_pos, oracle
+  milestones = jax.jit(jax.vmap(env.milestones))
+  return reset, step, obj_pos, oracle, milestones
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -177,6 +178,11 @@ class ClosedLoop:
   @property
   def _oracle_action(self):
     return _env_fns(self.env)[3]
+
+  @property
+  def milestones(self):
+    """states -> (reached i32 [B], total i32 [B]): the task's sub-goals met (TabletopEnv.milestones)."""
+    return _env_fns(self.env)[4]
 
   @functools.cached_property
   def _act(self):

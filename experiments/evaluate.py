@@ -123,6 +123,8 @@ def main(argv):
               flush=True)
     print(tables.markdown({c.method: r['summary']}))
     print(f"failures: {r['failures']}")
+    for line in tables.milestone_lines(r['summary']):
+      print(line)
     print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "
           f"{r['episodes_per_second']} episodes/s on {base['device']}")
   if _JSON.value:

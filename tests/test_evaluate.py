@@ -52,6 +52,10 @@ def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
   assert np.all(np.isfinite(a['reach_error'][a['valid']]))     # oracle_subgoal: target always known
   assert np.all(np.isnan(a['reach_error'][~a['valid']]))
   assert np.all(a['failure'][a['success']] == 0)
+  # rearrange: one milestone, met exactly on success (the env counts a success as all of them)
+  assert np.all(np.diff(a['milestones'], axis=1) >= 0) and np.all(a['milestones_total'] == 1)
+  np.testing.assert_array_equal(a['milestones'][:, -1] == 1, a['success'])
+  assert np.all(a['milestones'][:, 0] == 0)
   assert timing['first_plan_seconds'] and all(t > 0 for t in timing['first_plan_seconds'])
   b, _ = rollouts.run_episodes(loop, params, 'rearrange', 'L1', 0, 2, batch=2, progress=False)
   assert a.keys() == b.keys()
@@ -67,6 +71,7 @@ def test_closed_loop_end_to_end_and_deterministic(setup, tmp_path):
   assert [e['success'] for e in doc['episodes']] == a['success'].tolist()
   assert doc['episodes'][0]['prompt'] and doc['episodes'][0]['steps'] == int(a['steps'][0])
   assert sum(doc['failures'].values()) == int((~a['success']).sum())
+  assert [e['milestones'] for e in doc['episodes']] == [[int(x), 1] for x in a['success']]
 
 
 def test_tried_primitives_build_up_over_a_stall_streak_and_clear_on_progress():
@@ -226,6 +231,28 @@ def test_success_aggregation_per_family():
   assert s['families']['overall']['reach_error'] is None
   md = tables.markdown({'cotdiff': s})
   assert '| cotdiff |' in md and 'n/a' in md
+  assert r['milestones'] is None                        # outcomes saved before records had milestones
+
+
+def test_milestones_count_the_best_each_episode_met_and_pool_per_task():
+  # rearrange_then_restore: ep 0 restores (2 of 2), ep 1 finishes the first half and then loses it
+  # again, ep 2 never gets going; a second seed with one episode that finishes the first half
+  a = {'milestones': np.array([[0, 1, 2], [0, 1, 0], [0, 0, 0]]), 'milestones_total': np.array([2, 2, 2])}
+  o = tables.milestones_of(a)
+  assert o == {'milestones_reached': 3, 'milestones_total': 6, 'milestones_hist': [1, 1, 1]}
+  outs = [dict(_outcome('rearrange_then_restore', 0, 1, 3), **o),
+          dict(_outcome('rearrange_then_restore', 1, 0, 1), **tables.milestones_of(
+              {'milestones': np.array([[0, 1]]), 'milestones_total': np.array([2])})),
+          dict(_outcome('rearrange', 0, 1, 1), **tables.milestones_of(
+              {'milestones': np.array([[0, 1]]), 'milestones_total': np.array([1])}))]
+  s = tables.summarize(outs)
+  r = s['tasks']['rearrange_then_restore']
+  assert r['milestones'] == pytest.approx(4 / 8) and r['milestones_hist'] == [1, 2, 1]
+  fam = s['families']['rearrange']
+  assert fam['milestones'] == pytest.approx(5 / 9) and fam['milestones_hist'] is None
+  lines = tables.milestone_lines(s)
+  assert lines[1] == ('milestones rearrange_then_restore: 50.0% of sub-goals met; episodes by sub-goals '
+                      'met at best {0: 1, 1: 2, 2: 1}')
 
 
 def test_probe_reach_error_uses_decoded_subgoal_positions():

@@ -160,11 +160,18 @@ def test_check_decides_constructed_states(task):
     s, f, _ = task.check(spec, obj, prog, flags | task.monitor(spec, obj.pos, obj.quat))
     return bool(s), int(f)
 
+  def milestones(xy):
+    _, _, p = task.check(spec, _state(xy), prog, no_flags)
+    return tuple(map(int, task.milestones(spec, p)))
+
   two_in = far.copy(); two_in[0], two_in[1] = slots[0], slots[2]
   assert run(two_in) == (True, 0)
+  one_in = far.copy(); one_in[0] = slots[0]
+  assert [milestones(xy) for xy in (far, one_in, two_in)] == [(0, 2), (1, 2), (2, 2)]
   assert run(far) == (False, 0)
   three_in = two_in.copy(); three_in[2] = slots[1]
   assert run(three_in) == (False, FI['too_many_in_zone'])
+  assert milestones(three_in) == (2, 2)           # one too many: the count asked for stays met
   dis = two_in.copy(); dis[3] = [zone[0], zone[1] + zone[4] + C.HALF - 0.005]       # a distractor's edge in
   assert run(dis) == (False, FI['distractor_in_goal'])
   flagged = no_flags.at[base.MONITOR_FLAGS.index('zone_entered')].set(True)

@@ -179,6 +179,9 @@ def test_check_restore_constructed():
   # Back at the start with the distractor still parked: success.
   s, f, p2 = _check(task, spec, start.at[1].set(park), progress=p1)
   assert (s, f, int(p2[0])) == (True, 0, 2)
+  # milestones: the phases done, of two (plain rearrange records none: only success counts)
+  assert [tuple(map(int, task.milestones(spec, q))) for q in (p, p1, p2)] == [(0, 2), (1, 2), (2, 2)]
+  assert tuple(map(int, R.REARRANGE.milestones(spec, p2))) == (0, 1)
   # VIMA's flaw, fixed: the distractor restored onto its start (= the phase-1 target) is fine.
   assert _check(task, spec, start, progress=p1)[0]
   # Dragged object not back yet / too close to the distractor.

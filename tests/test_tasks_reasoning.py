@@ -247,6 +247,7 @@ def test_group_checks():
     one = moved(obj, 0, b + jnp.array([0.0, 0.5 * r]))
     s, f, p = check(spec, one, p0, NO_FLAGS)
     assert not s and f == 0 and p[R.P_MAIN] == 1
+    assert tuple(map(int, R.get(name).milestones(spec, p))) == (1, int(spec.goal['dragged'].sum()))
     both = moved(one, 1, b - jnp.array([0.5 * r, 0.0]))
     s, f, _ = check(spec, both, p0, NO_FLAGS)
     assert s and f == 0
@@ -315,6 +316,7 @@ def test_order_checks():
   assert check(spec, moved(obj, 0, orig), p1, NO_FLAGS)[1] == F['wrong_order']
   s, f, p2 = check(spec, moved(obj, 0, g2), p1, NO_FLAGS)
   assert not s and f == 0 and p2[R.P_STAGE] == 2
+  assert [tuple(map(int, R.get(name).milestones(spec, q))) for q in (p0, p1, p2)] == [(0, 3), (1, 3), (2, 3)]
   s, f, _ = check(spec, moved(obj, 0, g1), p2, NO_FLAGS)
   assert not s and f == 0                              # back to an earlier goal is not a later one
   s, f, _ = check(spec, moved(obj, 0, orig), p2, NO_FLAGS)
@@ -330,6 +332,8 @@ def test_combo_rotation_checks():
   obj = moved(moved(start_state(spec), 0, b + jnp.array([0.0, 0.06])), 1, b - jnp.array([0.0, 0.06]))
   s, f, p = check(spec, obj, task.init_progress(spec), NO_FLAGS)
   assert not s and f == 0 and p[R.P_COMBO_STARTED] == 1  # main goal met; rotation still to do
+  reached, total = map(int, task.milestones(spec, p))
+  assert (reached, total) == (int(spec.goal['dragged'].sum()), reached + 1)   # the rotation is the last
   r = int(spec.goal['rot_obj'])
   y0, a = float(obj.yaw[r]), float(spec.goal['rot_angle'])
   period = 2 * np.pi / assets.SYMMETRY_ORDER[int(spec.shape[r])]

@@ -62,6 +62,8 @@ def episode_summaries(arrays: dict) -> list[dict]:
         'refused_actions': int(arrays['refused'][i].sum()),
         'retried_actions': int(arrays['retried'][i].sum()) if 'retried' in arrays else 0,
         'reach_error_mean': _finite_or_none(reach.mean()) if reach.size else None,
+        **({'milestones': [int(arrays['milestones'][i].max()), int(arrays['milestones_total'][i])]}
+           if 'milestones' in arrays else {}),
     })
   return out
 

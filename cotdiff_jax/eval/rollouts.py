@@ -76,6 +76,8 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
   subgoals, actions, valid, clipped, refused, reach, retried = [], [], [], [], [], [], []
   tried = empty_tried(keys.shape[0])
   positions = [np.asarray(loop.obj_pos(states))]
+  reached, total = map(np.asarray, loop.milestones(states))
+  milestones = [reached]
   t0 = time.perf_counter()
   context = loop.prepare(params, states, x0)
   if context is not None:
@@ -98,6 +100,7 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
     if timing is not None:
       timing.setdefault('iter_seconds', []).append(time.perf_counter() - t0)
     positions.append(np.asarray(pos_after))
+    milestones.append(np.asarray(loop.milestones(states)[0]))
     live = ~done
     valid.append(live)
     action, frame = np.asarray(plan['action']), np.asarray(states.obs['rgb'])
@@ -136,6 +139,8 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       'active': active,
       'shape': np.asarray(states.spec.shape), 'texture': np.asarray(states.spec.texture),
       'obj_pos': np.concatenate([np.stack(positions, 1)] + [positions[-1][:, None]] * pad, 1),
+      'milestones': np.concatenate([np.stack(milestones, 1)] + [milestones[-1][:, None]] * pad, 1),
+      'milestones_total': total.astype(np.int32),
   }
   if 'dragged' in states.spec.goal:   # the rearrange family: how many objects the prompt asks to move
     out['num_dragged'] = np.asarray(states.spec.goal['dragged']).sum(-1).astype(np.int32)

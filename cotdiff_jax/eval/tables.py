@@ -5,7 +5,10 @@ records as well as on fresh evaluations. Per task: the mean and sample std over 
 success rate, and a Wilson 95% interval of all its episodes pooled. Per family / overall: a seed's rate
 is the mean of its tasks' rates (every task weighs the same, as in the paper's family averages); the
 Wilson interval pools the family's episodes. Clipped fraction = clipped actions / executed actions;
-reach error = mean over valid steps with a known target (None = n/a).
+reach error = mean over valid steps with a known target (None = n/a). Milestones = the task's
+sub-goals an episode met at best (TabletopEnv.milestones): their share of all sub-goals, and how many
+episodes got to k of them (which half of a two-phase task fails); None for outcomes saved before
+records had them.
 """
 from __future__ import annotations
 
@@ -26,7 +29,30 @@ def outcome_of(arrays: dict, task: str, seed: int) -> dict:
   return {'task': task, 'seed': int(seed), 'episodes': int(arrays['success'].shape[0]),
           'successes': int(np.asarray(arrays['success']).sum()),
           'actions': int(valid.sum()), 'clipped': int(np.asarray(arrays['clipped'])[valid].sum()),
-          'reach_sum': float(reach.sum()), 'reach_count': int(reach.size)}
+          'reach_sum': float(reach.sum()), 'reach_count': int(reach.size), **milestones_of(arrays)}
+
+
+def milestones_of(arrays: dict) -> dict:
+  """{'milestones_reached', 'milestones_total', 'milestones_hist'} of a record, or {} without them.
+  hist[k] = episodes whose best count of met sub-goals was k."""
+  if 'milestones' not in arrays:
+    return {}
+  best = np.asarray(arrays['milestones']).max(1)
+  total = np.asarray(arrays['milestones_total'])
+  return {'milestones_reached': int(best.sum()), 'milestones_total': int(total.sum()),
+          'milestones_hist': np.bincount(best, minlength=int(total.max(initial=0)) + 1).tolist()}
+
+
+def _milestone_block(outcomes: list[dict], per_task: bool) -> dict:
+  """The share of sub-goals met; the histogram only for one task (tasks count different things)."""
+  if not outcomes or any('milestones_total' not in o for o in outcomes):
+    return {'milestones': None, 'milestones_hist': None}
+  total = sum(o['milestones_total'] for o in outcomes)
+  hist = np.zeros(max(len(o['milestones_hist']) for o in outcomes), np.int64)
+  for o in outcomes:
+    hist[:len(o['milestones_hist'])] += o['milestones_hist']
+  return {'milestones': sum(o['milestones_reached'] for o in outcomes) / total if total else None,
+          'milestones_hist': hist.tolist() if per_task else None}
 
 
 def _block(outcomes: list[dict], tasks: list[str]) -> dict:
@@ -48,6 +74,7 @@ def _block(outcomes: list[dict], tasks: list[str]) -> dict:
       'episodes': n, 'successes': succ, 'wilson_low': low, 'wilson_high': high,
       'clipped_fraction': (sum(o['clipped'] for o in outcomes) / actions) if actions else None,
       'reach_error': (sum(o['reach_sum'] for o in outcomes) / rc) if rc else None,
+      **_milestone_block(outcomes, per_task=len(tasks) == 1),
       'tasks': list(tasks),
   }
 
@@ -64,6 +91,17 @@ def summarize(outcomes: list[dict]) -> dict:
     ft = [t for t in tasks if fam == 'overall' or envcfg.FAMILY_OF_TASK[t] == fam]
     if ft:
       out['families'][fam] = _block([o for o in outcomes if o['task'] in ft], ft)
+  return out
+
+
+def milestone_lines(summary: dict) -> list[str]:
+  """One line per task: the share of its sub-goals met, and episodes by how many they met at best."""
+  out = []
+  for task, b in summary['tasks'].items():
+    if b.get('milestones') is not None:
+      counts = ', '.join(f'{k}: {n}' for k, n in enumerate(b['milestones_hist']))
+      out.append(f'milestones {task}: {100 * b["milestones"]:.1f}% of sub-goals met; episodes by sub-goals '
+                 f'met at best {{{counts}}}')
   return out
 
 

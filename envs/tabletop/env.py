@@ -124,6 +124,14 @@ class TabletopEnv:
                  obs=self.draw(spec, pos, quat), bank_images=bank_images, bank_mask=bank_mask,
                  reward=jnp.float32(0), done=spec.sampling_failed, info=info)
 
+  def milestones(self, state: State):
+    """(reached i32 [], total i32 []) of the task's sub-goals (Task.milestones). A success counts as
+    all of them, which is how the sub-goals no progress word records (a plain rearrange, an L3-combo
+    instruction) are counted. reached == total without success is possible: every object in the
+    base with a distractor there too."""
+    reached, total = self.task.milestones(state.spec, state.progress)
+    return jnp.where(state.info['success'], total, jnp.minimum(reached, total)).astype(jnp.int32), total
+
   def step(self, state: State, action) -> State:
     action = jnp.asarray(action, jnp.float32).reshape(6)
     action, clipped, refused = clip_action(action)

@@ -101,6 +101,13 @@ class Task(Protocol):
   def monitor(self, spec: EpisodeSpec, pos: jax.Array, quat: jax.Array) -> jax.Array:
     """bool [NUM_MONITOR] at one physics step, from pickables' positions [Kp, 3] and quats [Kp, 4]."""
 
+  def milestones(self, spec: EpisodeSpec, progress: jax.Array):
+    """(reached i32 [], total i32 []): the task's countable sub-goals that `progress` records as met
+    (rearrange_then_restore: the two phases; the reasoning tasks: objects in the base or stages of the
+    order; the sweeps: blocks in the zone). The env's `milestones` counts a success as all of them, so a
+    task leaves out the ones its progress does not record (an L3-combo instruction, a plain rearrange).
+    Partial credit for reading failures, never a success criterion."""
+
 
 def yaw_quat(yaw):
   """wxyz quaternion of a rotation about z."""

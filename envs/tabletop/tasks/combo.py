@@ -186,6 +186,13 @@ class Combo:
     snap = dict(done=extra[0] == 1, yaw=_bits_f32(extra[1]), xy=_bits_f32(extra[2:4]))
     return progress[:nb], snap
 
+  def milestones(self, spec, progress):
+    # the base task's, then the appended instruction (met only by success); the base's progress
+    # words freeze when it is done, so its count stays whole from then on
+    bp, _ = self._split(progress)
+    reached, total = self.base.milestones(spec, bp)
+    return reached, total + 1
+
   # ---- checks -----------------------------------------------------------------------------------
   def monitor(self, spec, pos, quat) -> jax.Array:
     return self.base.monitor(spec, pos, quat)

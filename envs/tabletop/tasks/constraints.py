@@ -411,6 +411,10 @@ class Sweep:
     entered = footprint_overlaps(g['zone'], xy, yaw) & g['distractor']
     return jnp.stack([common.out_of_workspace_flag(pos, active), touched.any(), crossed.any(), entered.any()])
 
+  def milestones(self, spec, progress):
+    # the target blocks in the zone after the last push, up to the count asked for
+    return jnp.minimum(progress[1], spec.goal['count']).astype(jnp.int32), spec.goal['count'].astype(jnp.int32)
+
   def zone_count(self, spec, obj) -> jax.Array:
     return jnp.sum(footprint_inside(spec.goal['zone'], obj.pos[:, :2], obj.yaw) & spec.goal['target'])
 

@@ -242,6 +242,12 @@ class Rearrange:
   def init_progress(self, spec) -> jax.Array:
     return jnp.zeros((base.PROGRESS_SIZE,), jnp.int32)
 
+  def milestones(self, spec, progress):
+    # the phases done; plain rearrange has one, which only success marks
+    if self.restore:
+      return jnp.minimum(progress[0], 2).astype(jnp.int32), jnp.int32(2)
+    return jnp.int32(0), jnp.int32(1)
+
   def _goal_pose(self, spec, progress):
     restoring = progress[0] >= 1
     return jnp.where(restoring, spec.goal['start'], spec.goal['target']), restoring

@@ -281,6 +281,10 @@ class _ReasoningTask:
     """-> (action f32 [6], moved slot i32, base slot i32) of the main phase's next step."""
     raise NotImplementedError
 
+  def _main_total(self, spec):
+    """i32 []: how many sub-goals of the main goal progress[P_MAIN] counts."""
+    raise NotImplementedError
+
   # --- the protocol -------------------------------------------------------------------------------
   def sample(self, key, level, cfg) -> base.EpisodeSpec:
     """level: a name from assets.LEVELS, or its level_tables (possibly traced: one compile, all levels)."""
@@ -314,6 +318,11 @@ class _ReasoningTask:
 
   def _rotation_target(self, spec, progress):
     return progress[P_REF_MRAD].astype(jnp.float32) / 1000.0 + spec.goal['rot_angle']
+
+  def milestones(self, spec, progress):
+    # an L3-combo rotation is one more, met only by success
+    total = self._main_total(spec) + spec.goal['combo'].astype(jnp.int32)
+    return progress[P_MAIN].astype(jnp.int32), total.astype(jnp.int32)
 
   def _rotation_phase(self, spec, obj, progress):
     """The next step is the L3-combo rotation: the main goal was met and still is."""
@@ -416,6 +425,9 @@ class _GroupIntoBase(_ReasoningTask):
     g = spec.goal
     return common.xy_dist(obj.pos, spec.init_pose[g['base']]) <= g['radius']
 
+  def _main_total(self, spec):
+    return jnp.sum(spec.goal['dragged']).astype(jnp.int32)
+
   def _main(self, spec, obj, progress):
     g = spec.goal
     inside = self._in_base(spec, obj) & spec.active[:KP]
@@ -501,6 +513,9 @@ class _ManipulateOldNeighbor(_ReasoningTask):
   def _in_base(self, spec, obj, k):
     return common.xy_dist(obj.pos[k], spec.init_pose[spec.goal['base']]) <= spec.goal['radius']
 
+  def _main_total(self, spec):
+    return jnp.int32(2)   # the dragged object, then its neighbour
+
   def _main(self, spec, obj, progress):
     g = spec.goal
     d_in = self._in_base(spec, obj, g['dragged_obj'])
@@ -567,6 +582,9 @@ class _PickInOrderThenRestore(_ReasoningTask):
     goal = dict(sequence=seq, radius=jnp.float32(ORDER_RADIUS))
     images = dict(dragged_obj=1, base_obj_1=1 + KP + 1, base_obj_2=1 + KP + 2)
     return slots, goal, images, {}, jnp.int32(0), ~(ok_t & ok_o & enough.any()), jnp.int32(0)
+
+  def _main_total(self, spec):
+    return jnp.int32(3)   # the stages of the order
 
   def _main(self, spec, obj, progress):
     seq = spec.goal['sequence']
