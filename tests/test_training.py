@@ -306,10 +306,10 @@ def test_on_device_source_flags_the_push_tasks():
   assert src.pushes == [False, True, True]
 
 
-def test_init_from_grows_released_weights_into_the_default_concats(tmp_path):
-  """init_from over weights without unet.scene_concat and start_concat, into a config with both on (the
-  defaults): the old weights load (conv_in widened), the notes say what grew; a switch that is not
-  growable (another width) is still refused."""
+def test_init_from_grows_released_weights_into_both_concats(tmp_path):
+  """init_from over weights without unet.scene_concat and start_concat, into a config with both on
+  (scene_concat is the default): the old weights load (conv_in widened), the notes say what grew; a
+  switch that is not growable (another width) is still refused."""
   old = tiny(tmp_path / 'a')
   old.model.unet.scene_concat = old.model.unet.start_concat = False
   models_old = models_lib.make_models(T.resolve(old))
@@ -321,7 +321,8 @@ def test_init_from_grows_released_weights_into_the_default_concats(tmp_path):
   release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype='float32')
   c = tiny(tmp_path / 'b')
   c.init_from = str(tmp_path / 'rel')
-  assert c.model.unet.scene_concat and c.model.unet.start_concat
+  c.model.unet.start_concat = True
+  assert c.model.unet.scene_concat
   model_cfg = T.resolve(c)
   models = models_lib.make_models(model_cfg)
   meta = loop.stage_meta(c, 'diffusion', model_cfg, c.per_device_batch)

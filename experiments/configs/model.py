@@ -48,11 +48,11 @@ def _base() -> ml_collections.ConfigDict:
       # the paper's E (frame and noise only). An absent key (configs saved before it) means off.
       scene_concat=True,
       # start_concat: x_0 (the episode's first frame) joins E's input after the scene, so the restore
-      # half of rearrange_then_restore can read where objects started (nn/unet.py). On by default since
-      # session 21 (tiny rearrange_then_restore 15.7% against 2.0% without, rearrange 46.3 against 49.7,
-      # trained on both; docs/training.md); our addition, like scene_concat. An absent key (configs
-      # saved before it) means off.
-      start_concat=True))
+      # half of rearrange_then_restore can read where objects started (nn/unet.py); our addition, like
+      # scene_concat. Off by default: at tiny scale it lifts the rearrange family (rearrange_then_restore
+      # 15.7% against 2.0%, session 21) but halves the reasoning family (7.3% against 15.0%, session 22;
+      # docs/training.md). An absent key (configs saved before it) means off.
+      start_concat=False))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
