@@ -50,7 +50,7 @@ def _base() -> ml_collections.ConfigDict:
       # start_concat: x_0 (the episode's first frame) joins E's input after the scene, so the restore
       # half of rearrange_then_restore can read where objects started (nn/unet.py); our addition, like
       # scene_concat. Off by default: at tiny scale it lifts the rearrange family (rearrange_then_restore
-      # 15.7% against 2.0%, session 21) but halves the reasoning family (7.3% against 15.0%, session 22;
+      # 15.7% against 2.0%, session 21) but halves the reasoning family (6.5% against 13.8%, session 22;
       # docs/training.md). An absent key (configs saved before it) means off.
       start_concat=False))
   c.diffusion = ml_collections.ConfigDict(dict(
