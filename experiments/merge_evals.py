@@ -1,6 +1,6 @@
 """One evaluation JSON from several that ran different tasks of the same row.
 
-  python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel]
+  python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel] [--per_family]
 
 A row of the results tables is one method, level, benchmark version, eval seeds and weights over
 every task. When its tasks were evaluated in separate runs (the sweeps on one day, the pick-place
@@ -37,7 +37,22 @@ def _weights_key(doc: dict) -> dict:
           for tree, m in (doc.get('models') or {}).items()}
 
 
-def check_mergeable(docs: list[dict], names: list[str], allow=()) -> None:
+def families_of(doc: dict) -> tuple[str, ...]:
+  from envs.tabletop import config as envcfg
+  return tuple(sorted({envcfg.FAMILY_OF_TASK[t] for t in doc['tasks']}, key=envcfg.FAMILIES.index))
+
+
+def _check_per_family_weights(docs: list[dict], names: list[str]) -> None:
+  owner = {}    # family -> (weights, name) of the first input that plays it
+  for doc, name in zip(docs, names):
+    for fam in families_of(doc):
+      if fam in owner and owner[fam][0] != _weights_key(doc):
+        raise ValueError(f'{name}: family {fam} is also played by other weights in {owner[fam][1]}; '
+                         'per-family rows need one set of weights per family')
+      owner.setdefault(fam, (_weights_key(doc), name))
+
+
+def check_mergeable(docs: list[dict], names: list[str], allow=(), per_family: bool = False) -> None:
   bad_allow = sorted(set(allow) - set(ALLOWABLE))
   if bad_allow:
     raise ValueError(f'--allow {",".join(bad_allow)}: only {", ".join(ALLOWABLE)} may differ')
@@ -47,7 +62,7 @@ def check_mergeable(docs: list[dict], names: list[str], allow=()) -> None:
       if k not in allow and doc.get(k) != first.get(k):
         raise ValueError(f'{name}: {k} is {doc.get(k)!r}, but {names[0]} has {first.get(k)!r}'
                          + (f' (pass --allow {k} if it does not act on the other tasks)' if k in ALLOWABLE else ''))
-    if _weights_key(doc) != _weights_key(first):
+    if not per_family and _weights_key(doc) != _weights_key(first):
       raise ValueError(f'{name}: other weights than {names[0]} (release sha256 / step per tree: '
                        f'{_weights_key(doc)} vs {_weights_key(first)})')
   seen = {}
@@ -57,16 +72,39 @@ def check_mergeable(docs: list[dict], names: list[str], allow=()) -> None:
       if pair in seen:
         raise ValueError(f'{name}: (task {pair[0]}, seed {pair[1]}) is also in {seen[pair]}')
       seen[pair] = name
+  if per_family:
+    _check_per_family_weights(docs, names)
 
 
-def merge(docs: list[dict], names: list[str], allow=()) -> dict:
+def _per_family_models(docs: list[dict], names: list[str]) -> tuple[dict, dict, dict]:
+  """models and train seeds keyed '<families>/<tree>', one entry per distinct weights (a tree two families
+  share is listed once, under both names), and family -> the files that play it."""
+  from envs.tabletop import config as envcfg
+  fams_of, model_of, seeds_of, owner = {}, {}, {}, {}
+  for doc, name in zip(docs, names):
+    for tree, m in (doc.get('models') or {}).items():
+      key = (tree,) + _weights_key({'models': {tree: m}})[tree]
+      fams_of.setdefault(key, set()).update(families_of(doc))
+      model_of.setdefault(key, m)
+      seeds_of.setdefault(key, (doc.get('train_seeds') or {}).get(tree))
+    for f in families_of(doc):
+      owner.setdefault(f, []).append(os.path.basename(name))
+  label = lambda key: '+'.join(sorted(fams_of[key], key=envcfg.FAMILIES.index)) + '/' + key[0]
+  models = {label(k): m for k, m in model_of.items()}
+  seeds = {label(k): v for k, v in seeds_of.items() if v is not None}
+  return models, seeds, owner
+
+
+def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False) -> dict:
   from cotdiff_jax.eval import tables
   from envs.tabletop import config as envcfg
   for doc, name in zip(docs, names):
     if 'outcomes' not in doc or 'method' not in doc:
       raise ValueError(f'{name}: not an experiments.evaluate --json file (no outcomes / method)')
-  check_mergeable(docs, names, allow)
+  check_mergeable(docs, names, allow, per_family)
   out = {k: v for k, v in docs[0].items() if k not in PER_RUN}
+  if per_family:
+    out['models'], out['train_seeds'], out['per_family'] = _per_family_models(docs, names)
   out['outcomes'] = [o for d in docs for o in d['outcomes']]
   out['summary'] = tables.summarize(out['outcomes'])
   out['tasks'] = sorted({t for d in docs for t in d['tasks']}, key=envcfg.TASKS.index)
@@ -90,7 +128,8 @@ def merge(docs: list[dict], names: list[str], allow=()) -> dict:
                              file=os.path.basename(n), tasks=d['tasks']) for d, n in zip(docs, names)]
   out['git_commit'] = '+'.join(dict.fromkeys(str(d.get('git_commit')) for d in docs))
   out['command'] = ('python -m experiments.merge_evals ' + ' '.join(os.path.basename(n) for n in names)
-                    + ''.join(f' --allow {k}' for k in allow) + ' (each input\'s command: merged_from)')
+                    + ''.join(f' --allow {k}' for k in allow) + (' --per_family' if per_family else '')
+                    + ' (each input\'s command: merged_from)')
   return out
 
 
@@ -99,6 +138,8 @@ def main(argv=None) -> int:
   ap.add_argument('inputs', nargs='+', help='experiments.evaluate --json files')
   ap.add_argument('--out', required=True)
   ap.add_argument('--allow', action='append', default=[], help=f'a field that may differ: {", ".join(ALLOWABLE)}')
+  ap.add_argument('--per_family', action='store_true',
+                  help='inputs may hold different weights, one set per task family (models keyed family/tree)')
   args = ap.parse_args(argv)
   if len(args.inputs) < 2:
     print('give at least two evaluation JSONs to merge', file=sys.stderr)
@@ -111,7 +152,7 @@ def main(argv=None) -> int:
     with open(p) as f:
       docs.append(json.load(f))
   try:
-    merged = merge(docs, args.inputs, args.allow)
+    merged = merge(docs, args.inputs, args.allow, args.per_family)
   except ValueError as e:
     print(f'merge_evals: {e}', file=sys.stderr)
     return 2

@@ -116,7 +116,7 @@ def success_table(evals: list[dict], level: str) -> str:
                       for w, m in models.items()) or 'n/a'
     reach = ov.get('reach_error')
     lines.append(
-        f"| {e['method']} | {benchmark_of(e)} | {','.join(e.get('views', []))} | "
+        f"| {e['method']}{' (per-family models)' if e.get('per_family') else ''} | {benchmark_of(e)} | {','.join(e.get('views', []))} | "
         + ' | '.join(_pct(fam.get(f)) for f in FAMILY_COLS)
         + f" | [{100 * ov.get('wilson_low', 0):.1f}, {100 * ov.get('wilson_high', 1):.1f}]"
         f" | {ov.get('episodes', '?')} | {','.join(map(str, e.get('eval_seeds', [])))}"

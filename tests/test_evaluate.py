@@ -605,3 +605,36 @@ def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
   assert [r.split(' | ')[1] for r in rows] == ['0.3.0', '0.2.0']          # newest first
   assert '90.0' in rows[0] and '20.0' in rows[1]
   assert 'L1: oracle_subgoal 0.3.0' in out.read_text()                  # the bar is the newest row's
+
+
+def test_merge_evals_per_family_rows_name_each_familys_weights_and_refuse_two_for_one_family():
+  from cotdiff_jax.eval import tables
+  from experiments import merge_evals, report
+  w = lambda sha: {'release_sha256': sha, 'step': 100, 'source': '/x', 'params': 10}
+  shared = w('pol')
+  pick = [_merge_outcome('rearrange', s, 6) for s in (0, 1)]
+  reason = [_merge_outcome('same_shape', s, 4) for s in (0, 1)]
+  push = [_merge_outcome('sweep_without_touching', s, 2) for s in (0, 1)]
+  a = _eval_doc(pick, models={'planner': w('r'), 'policy': shared}, train_seeds={'planner': {'seed': 0}})
+  b = _eval_doc(reason, models={'planner': w('s'), 'policy': shared})
+  c = _eval_doc(push, models={'planner': w('c'), 'policy': w('cpol')})
+  with pytest.raises(ValueError, match='other weights'):
+    merge_evals.merge([a, b, c], ['a.json', 'b.json', 'c.json'])
+  merged = merge_evals.merge([a, b, c], ['a.json', 'b.json', 'c.json'], per_family=True)
+  assert merged['summary'] == tables.summarize(pick + reason + push)
+  # One entry per distinct weights: the policy a and b share is listed once, under both families.
+  assert sorted(merged['models']) == ['constraints/planner', 'constraints/policy', 'rearrange+reasoning/policy',
+                                      'rearrange/planner', 'reasoning/planner']
+  assert merged['train_seeds'] == {'rearrange/planner': {'seed': 0}}
+  assert merged['per_family'] == {'rearrange': ['a.json'], 'reasoning': ['b.json'], 'constraints': ['c.json']}
+  assert '--per_family' in merged['command']
+  row = [l for l in report.success_table([merged], 'L1').splitlines() if l.startswith('| oracle_subgoal')][0]
+  assert 'oracle_subgoal (per-family models)' in row and '| 50 |' in row     # params: 5 distinct trees x 10
+  # A second family member with other weights is refused, naming the family.
+  rtr = _eval_doc([_merge_outcome('rearrange_then_restore', s, 1) for s in (0, 1)], models={'planner': w('x')})
+  with pytest.raises(ValueError, match='family rearrange'):
+    merge_evals.merge([a, rtr], ['a.json', 'rtr.json'], per_family=True)
+  # ... but the same weights on another task of the family are the same row.
+  same = _eval_doc([_merge_outcome('rearrange_then_restore', s, 1) for s in (0, 1)], models=a['models'])
+  assert merge_evals.merge([a, same], ['a.json', 'same.json'], per_family=True)['per_family'] == {
+      'rearrange': ['a.json', 'same.json']}
