@@ -1,17 +1,18 @@
-"""One evaluation JSON from several that ran different tasks of the same row.
+"""One evaluation JSON from several that ran different tasks or seeds of the same row.
 
   python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel] [--per_family]
 
 A row of the results tables is one method, level, benchmark version, eval seeds and weights over
-every task. When its tasks were evaluated in separate runs (the sweeps on one day, the pick-place
-tasks on another), this writes the JSON that experiments.report reads as one row: the (task, seed)
-outcomes are concatenated and the summary (per task, per family, overall, Wilson intervals) is
-recomputed from them exactly as experiments.evaluate computes it.
+every task. When its tasks or its eval seeds were evaluated in separate runs (the sweeps on one day,
+the pick-place tasks on another; seed 2 after seeds 0 and 1), this writes the JSON that
+experiments.report reads as one row: the (task, seed) outcomes are concatenated and the summary (per
+task, per family, overall, Wilson intervals) is recomputed from them exactly as experiments.evaluate
+computes it.
 
 Refused, with the differing field named: inputs that differ in anything that changes what a success
-means (see MUST_MATCH; the weights are compared by their release sha256 and step), or that share a
-(task, seed) pair. --allow FIELD accepts a difference in a decoding setting that the user knows does
-not act on the other file's tasks (e.g. decode_push_travel between pick-place tasks and pushes); the
+means (see MUST_MATCH; the weights are compared by their release sha256 and step), that share a
+(task, seed) pair, or that leave a hole in the grid of tasks x eval seeds. --allow FIELD accepts a
+difference in a decoding setting that the user knows does not act on the other file's tasks (e.g. decode_push_travel between pick-place tasks and pushes); the
 merged JSON keeps every input's value per task in `merged_from`, and the field itself becomes the list
 of distinct values.
 """
@@ -23,7 +24,7 @@ import os
 import sys
 
 # What must be equal for outcomes of two runs to be one row.
-MUST_MATCH = ('method', 'level', 'benchmark_version', 'split', 'preset', 'eval_seeds',
+MUST_MATCH = ('method', 'level', 'benchmark_version', 'split', 'preset',
               'episodes_per_task_seed', 'views', 'planner', 'compute_dtype', 'decode_separation',
               'decode_retry', 'decode_push_travel')
 # Fields a merge may let differ (--allow): decoding rules whose effect is confined to some tasks.
@@ -72,6 +73,13 @@ def check_mergeable(docs: list[dict], names: list[str], allow=(), per_family: bo
       if pair in seen:
         raise ValueError(f'{name}: (task {pair[0]}, seed {pair[1]}) is also in {seen[pair]}')
       seen[pair] = name
+  # Inputs may split a row by seed as well as by task, but the row is a full grid: every task at every seed.
+  seeds = sorted({int(x) for d in docs for x in d.get('eval_seeds', [])})
+  for task in sorted({t for d in docs for t in d['tasks']}):
+    missing = [x for x in seeds if (task, x) not in seen]
+    if missing:
+      raise ValueError(f'eval_seeds: task {task} has no outcome at seed(s) {missing} in any input, but the '
+                       f'inputs together declare seeds {seeds}; a row needs every task at every seed')
   if per_family:
     _check_per_family_weights(docs, names)
 
@@ -105,6 +113,7 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
   out = {k: v for k, v in docs[0].items() if k not in PER_RUN}
   if per_family:
     out['models'], out['train_seeds'], out['per_family'] = _per_family_models(docs, names)
+  out['eval_seeds'] = sorted({int(x) for d in docs for x in d.get('eval_seeds', [])})
   out['outcomes'] = [o for d in docs for o in d['outcomes']]
   out['summary'] = tables.summarize(out['outcomes'])
   out['tasks'] = sorted({t for d in docs for t in d['tasks']}, key=envcfg.TASKS.index)

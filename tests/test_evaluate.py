@@ -570,6 +570,14 @@ def test_merge_evals_recomputes_the_row_from_outcomes_and_refuses_what_is_not_on
   other = _eval_doc(push, models={'policy': {'release_sha256': 'def', 'step': 100, 'source': '/x'}})
   with pytest.raises(ValueError, match='other weights'):
     merge_evals.merge([a, other], ['a.json', 'b.json'])
+  # Split by seed: seed 2 of every task from another run completes the grid; a hole is refused.
+  late = _eval_doc([_merge_outcome(t, 2, 4) for t in ('rearrange', 'same_shape', 'sweep_without_touching')],
+                   eval_seeds=[2])
+  grid = merge_evals.merge([a, b, late], ['a.json', 'b.json', 'late.json'])
+  assert grid['eval_seeds'] == [0, 1, 2] and grid['summary']['families']['overall']['seeds'] == 3
+  assert grid['summary'] == tables.summarize(pick + push + late['outcomes'])
+  with pytest.raises(ValueError, match=r'eval_seeds: task sweep_without_touching .*\[2\]'):
+    merge_evals.merge([a, b, _eval_doc(late['outcomes'][:2], eval_seeds=[2])], ['a.json', 'b.json', 'late.json'])
   with pytest.raises(ValueError, match=r'same_shape, seed 1'):
     merge_evals.merge([a, _eval_doc([_merge_outcome('same_shape', 1, 3)])], ['a.json', 'b.json'])
   # A decoding rule that acts on one file's tasks only may differ when allowed; both values are kept.
