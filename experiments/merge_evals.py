@@ -1,6 +1,7 @@
 """One evaluation JSON from several that ran different tasks or seeds of the same row.
 
   python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel] [--per_family]
+      [--seeds 0]
 
 A row of the results tables is one method, level, benchmark version, eval seeds and weights over
 every task. When its tasks or its eval seeds were evaluated in separate runs (the sweeps on one day,
@@ -103,12 +104,24 @@ def _per_family_models(docs: list[dict], names: list[str]) -> tuple[dict, dict, 
   return models, seeds, owner
 
 
-def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False) -> dict:
+def keep_seeds(doc: dict, seeds, name: str) -> dict:
+  """doc with only the outcomes of these eval seeds (each must be one of doc's)."""
+  missing = sorted(set(seeds) - {int(x) for x in doc.get('eval_seeds', [])})
+  if missing:
+    raise ValueError(f'{name}: --seeds {missing} not among its eval_seeds {doc.get("eval_seeds")}')
+  out = dict(doc, outcomes=[o for o in doc['outcomes'] if int(o['seed']) in seeds], eval_seeds=sorted(seeds),
+             seeds_dropped=sorted({int(x) for x in doc['eval_seeds']} - set(seeds)))
+  return out
+
+
+def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False, seeds=None) -> dict:
   from cotdiff_jax.eval import tables
   from envs.tabletop import config as envcfg
   for doc, name in zip(docs, names):
     if 'outcomes' not in doc or 'method' not in doc:
       raise ValueError(f'{name}: not an experiments.evaluate --json file (no outcomes / method)')
+  if seeds is not None:
+    docs = [keep_seeds(d, [int(x) for x in seeds], n) for d, n in zip(docs, names)]
   check_mergeable(docs, names, allow, per_family)
   out = {k: v for k, v in docs[0].items() if k not in PER_RUN}
   if per_family:
@@ -122,6 +135,8 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
     for k, v in (d.get('failures') or {}).items():
       failures[k] = failures.get(k, 0) + int(v)
   out['failures'] = failures
+  if seeds is not None:   # evaluate tallies failures over all its seeds: those of the kept ones are unknown
+    out['failures'] = None
   pair_devices = {}
   for d in docs:
     pair_devices.update(d.get('pair_devices') or {})
@@ -133,11 +148,12 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
       if d.get(k) not in values:
         values.append(d.get(k))
     out[k] = values if len(values) > 1 else values[0]
-  out['merged_from'] = [dict({k: d.get(k) for k in PER_RUN + tuple(allow) if k in d},
+  out['merged_from'] = [dict({k: d.get(k) for k in PER_RUN + tuple(allow) + ('seeds_dropped',) if k in d},
                              file=os.path.basename(n), tasks=d['tasks']) for d, n in zip(docs, names)]
   out['git_commit'] = '+'.join(dict.fromkeys(str(d.get('git_commit')) for d in docs))
   out['command'] = ('python -m experiments.merge_evals ' + ' '.join(os.path.basename(n) for n in names)
                     + ''.join(f' --allow {k}' for k in allow) + (' --per_family' if per_family else '')
+                    + (f" --seeds {','.join(map(str, seeds))}" if seeds is not None else '')
                     + ' (each input\'s command: merged_from)')
   return out
 
@@ -147,6 +163,7 @@ def main(argv=None) -> int:
   ap.add_argument('inputs', nargs='+', help='experiments.evaluate --json files')
   ap.add_argument('--out', required=True)
   ap.add_argument('--allow', action='append', default=[], help=f'a field that may differ: {", ".join(ALLOWABLE)}')
+  ap.add_argument('--seeds', default=None, help='comma list: keep only these eval seeds of every input')
   ap.add_argument('--per_family', action='store_true',
                   help='inputs may hold different weights, one set per task family (models keyed family/tree)')
   args = ap.parse_args(argv)
@@ -161,7 +178,8 @@ def main(argv=None) -> int:
     with open(p) as f:
       docs.append(json.load(f))
   try:
-    merged = merge(docs, args.inputs, args.allow, args.per_family)
+    seeds = [int(x) for x in args.seeds.split(',')] if args.seeds else None
+    merged = merge(docs, args.inputs, args.allow, args.per_family, seeds)
   except ValueError as e:
     print(f'merge_evals: {e}', file=sys.stderr)
     return 2

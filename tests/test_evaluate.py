@@ -642,6 +642,12 @@ def test_merge_evals_per_family_rows_name_each_familys_weights_and_refuse_two_fo
   rtr = _eval_doc([_merge_outcome('rearrange_then_restore', s, 1) for s in (0, 1)], models={'planner': w('x')})
   with pytest.raises(ValueError, match='family rearrange'):
     merge_evals.merge([a, rtr], ['a.json', 'rtr.json'], per_family=True)
+  # --seeds keeps a slice of every input: seed 0 of all three files is a row of its own.
+  zero = merge_evals.merge([a, b, c], ['a.json', 'b.json', 'c.json'], per_family=True, seeds=[0])
+  assert zero['eval_seeds'] == [0] and zero['summary'] == tables.summarize(pick[:1] + reason[:1] + push[:1])
+  assert [m['seeds_dropped'] for m in zero['merged_from']] == [[1]] * 3 and zero['failures'] is None
+  with pytest.raises(ValueError, match=r'--seeds \[2\] not among'):
+    merge_evals.merge([a, b], ['a.json', 'b.json'], per_family=True, seeds=[0, 2])
   # ... but the same weights on another task of the family are the same row.
   same = _eval_doc([_merge_outcome('rearrange_then_restore', s, 1) for s in (0, 1)], models=a['models'])
   assert merge_evals.merge([a, same], ['a.json', 'same.json'], per_family=True)['per_family'] == {

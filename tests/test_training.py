@@ -37,25 +37,33 @@ def tiny(workdir='/tmp/unused'):
   return c
 
 
-@pytest.mark.parametrize('stage', ['align', 'diffusion', 'policy'])
-def test_a_few_steps_lower_the_loss_on_a_fixed_batch(stage):
-  c = tiny()
-  T.validate(c, stage)
-  models = models_lib.make_models(T.resolve(c))
-  params = stages.init_params(models, jax.random.key(0), stage)
-  batch = source.SyntheticSource(c.env, 4, 0, 0, 8).batch(0)
+def _losses_of_a_few_steps(stage, c, models, params, batch, steps=6):
   loss_fn = stages.make_loss(stage, models, c)
   tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params))
-  st = state_lib.make_train_state(params, tx, 0)
+  st = state_lib.make_train_state(jax.tree.map(jnp.copy, params), tx, 0)   # the update donates its state
   # A fixed rng so the diffusion loss sees the same noise every step: the drop is from learning only.
   fixed = lambda p, b, rng: loss_fn(p, b, jax.random.key(1))
   update = state_lib.make_update_fn(fixed, tx, 0.9)
   losses = []
-  for _ in range(6):
+  for _ in range(steps):
     st, m = update(st, batch)
     losses.append(float(m['loss']))
-  assert all(np.isfinite(losses))
-  assert losses[-1] < losses[0], losses
+  return losses
+
+
+@pytest.mark.parametrize('trees', [('align', 'diffusion'), ('policy',)], ids=['planner', 'policy'])
+def test_a_few_steps_lower_the_loss_on_a_fixed_batch(trees):
+  """Stages 1 and 2 train the same planner tree: one init (a ~40 s compile on CI's CPU) serves both."""
+  c = tiny()
+  for stage in trees:
+    T.validate(c, stage)
+  models = models_lib.make_models(T.resolve(c))
+  params = stages.init_params(models, jax.random.key(0), trees[0])
+  batch = source.SyntheticSource(c.env, 4, 0, 0, 8).batch(0)
+  for stage in trees:
+    losses = _losses_of_a_few_steps(stage, c, models, params, batch)
+    assert all(np.isfinite(losses)), (stage, losses)
+    assert losses[-1] < losses[0], (stage, losses)
 
 
 @pytest.mark.parametrize('grid', [(), (2, 4)])
