@@ -19,5 +19,6 @@ def since(version: str, first: str) -> bool:
 
 # Evaluation JSONs written before they recorded benchmark_version (commit acf3910) name only the env
 # config hash of their weights; these hashes identify the version those runs evaluated (the gpu-preset
-# env of releases/gpu_h100, docs/results.md). Used by experiments.report to label old rows.
-ENV_HASH_VERSIONS = {'454b005c9b3b44e3': '0.2.0'}
+# env of releases/gpu_h100, docs/results.md; the tiny-preset env of releases/cpu_tiny, session 2 of
+# docs/results_cpu_tiny.md). Used by experiments.report to label old rows.
+ENV_HASH_VERSIONS = {'454b005c9b3b44e3': '0.2.0', '0d70c166e3d63134': '0.1.0'}
