@@ -13,9 +13,9 @@ computes it.
 Refused, with the differing field named: inputs that differ in anything that changes what a success
 means (see MUST_MATCH; the weights are compared by their release sha256 and step), that share a
 (task, seed) pair, or that leave a hole in the grid of tasks x eval seeds. --allow FIELD accepts a
-difference in a decoding setting that the user knows does not act on the other file's tasks (e.g. decode_push_travel between pick-place tasks and pushes); the
-merged JSON keeps every input's value per task in `merged_from`, and the field itself becomes the list
-of distinct values.
+difference in a decoding setting that the user knows does not act on the other file's tasks (e.g.
+decode_push_travel between pick-place tasks and pushes); the merged JSON keeps every input's value per
+task in `merged_from`, and the field itself becomes the list of distinct values.
 """
 from __future__ import annotations
 
