@@ -34,9 +34,17 @@ ALLOWABLE = ('decode_separation', 'decode_retry', 'decode_push_travel')
 PER_RUN = ('git_commit', 'command', 'device', 'batch', 'episodes_per_second', 'plan_step_seconds', 'timing')
 
 
+def _tree_key(m: dict) -> tuple:
+  """What identifies one tree's weights in an evaluation's provenance."""
+  return m.get('release_sha256'), m.get('step'), m.get('source') if m.get('source') == 'fresh' else None
+
+
 def _weights_key(doc: dict) -> dict:
-  return {tree: (m.get('release_sha256'), m.get('step'), m.get('source') if m.get('source') == 'fresh' else None)
-          for tree, m in (doc.get('models') or {}).items()}
+  return {tree: _tree_key(m) for tree, m in (doc.get('models') or {}).items()}
+
+
+def _declared_seeds(docs: list[dict]) -> list[int]:
+  return sorted({int(x) for d in docs for x in d.get('eval_seeds', [])})
 
 
 def families_of(doc: dict) -> tuple[str, ...]:
@@ -75,7 +83,7 @@ def check_mergeable(docs: list[dict], names: list[str], allow=(), per_family: bo
         raise ValueError(f'{name}: (task {pair[0]}, seed {pair[1]}) is also in {seen[pair]}')
       seen[pair] = name
   # Inputs may split a row by seed as well as by task, but the row is a full grid: every task at every seed.
-  seeds = sorted({int(x) for d in docs for x in d.get('eval_seeds', [])})
+  seeds = _declared_seeds(docs)
   for task in sorted({t for d in docs for t in d['tasks']}):
     missing = [x for x in seeds if (task, x) not in seen]
     if missing:
@@ -92,7 +100,7 @@ def _per_family_models(docs: list[dict], names: list[str]) -> tuple[dict, dict, 
   fams_of, model_of, seeds_of, owner = {}, {}, {}, {}
   for doc, name in zip(docs, names):
     for tree, m in (doc.get('models') or {}).items():
-      key = (tree,) + _weights_key({'models': {tree: m}})[tree]
+      key = (tree,) + _tree_key(m)
       fams_of.setdefault(key, set()).update(families_of(doc))
       model_of.setdefault(key, m)
       seeds_of.setdefault(key, (doc.get('train_seeds') or {}).get(tree))
@@ -109,9 +117,8 @@ def keep_seeds(doc: dict, seeds, name: str) -> dict:
   missing = sorted(set(seeds) - {int(x) for x in doc.get('eval_seeds', [])})
   if missing:
     raise ValueError(f'{name}: --seeds {missing} not among its eval_seeds {doc.get("eval_seeds")}')
-  out = dict(doc, outcomes=[o for o in doc['outcomes'] if int(o['seed']) in seeds], eval_seeds=sorted(seeds),
-             seeds_dropped=sorted({int(x) for x in doc['eval_seeds']} - set(seeds)))
-  return out
+  return dict(doc, outcomes=[o for o in doc['outcomes'] if int(o['seed']) in seeds], eval_seeds=sorted(seeds),
+              seeds_dropped=sorted({int(x) for x in doc['eval_seeds']} - set(seeds)))
 
 
 def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False, seeds=None) -> dict:
@@ -126,7 +133,7 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
   out = {k: v for k, v in docs[0].items() if k not in PER_RUN}
   if per_family:
     out['models'], out['train_seeds'], out['per_family'] = _per_family_models(docs, names)
-  out['eval_seeds'] = sorted({int(x) for d in docs for x in d.get('eval_seeds', [])})
+  out['eval_seeds'] = _declared_seeds(docs)
   out['outcomes'] = [o for d in docs for o in d['outcomes']]
   out['summary'] = tables.summarize(out['outcomes'])
   out['tasks'] = sorted({t for d in docs for t in d['tasks']}, key=envcfg.TASKS.index)
@@ -134,9 +141,8 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
   for d in docs:
     for k, v in (d.get('failures') or {}).items():
       failures[k] = failures.get(k, 0) + int(v)
-  out['failures'] = failures
-  if seeds is not None:   # evaluate tallies failures over all its seeds: those of the kept ones are unknown
-    out['failures'] = None
+  # evaluate tallies failures over all its seeds: those of a slice of seeds are unknown
+  out['failures'] = failures if seeds is None else None
   pair_devices = {}
   for d in docs:
     pair_devices.update(d.get('pair_devices') or {})
