@@ -6,7 +6,7 @@ bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) 
 """
 import time
 
-from absl import app, flags
+from absl import flags
 
 from experiments import cli
 
@@ -95,4 +95,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

@@ -83,6 +83,19 @@ def write_json(path: str, obj) -> None:
   os.replace(tmp, path)
 
 
+def run(main) -> None:
+  """absl's app.run, with the INFO chatter of the libraries under us (orbax logs every checkpoint save and
+  load in a dozen lines) hidden unless the user asks for it with -v/--verbosity."""
+  from absl import app, logging
+
+  def quiet_main(argv):
+    if not flags.FLAGS['verbosity'].present:
+      logging.set_verbosity(logging.WARNING)
+    return main(argv)
+
+  app.run(quiet_main)
+
+
 def stage_command(stage: str):
   """The main() of a training-stage command (flags: --config, --config.x=y, --resume)."""
   config = define_config('train')

@@ -5,7 +5,9 @@ checkpoint; default: the tiny preset's stage-2 checkpoint, EMA weights, bf16.
 """
 import os
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 _CKPT = flags.DEFINE_string('ckpt', os.path.join('runs', 'tiny', 'diffusion', 'ckpt'), 'checkpoint dir')
 _OUT = flags.DEFINE_string('out', None, 'release dir (default: <ckpt>/../release)')
@@ -24,4 +26,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

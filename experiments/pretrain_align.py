@@ -3,11 +3,10 @@
 Stage 1: S and D on mask prediction (BCE + dice), mask IoU reported.
 Checkpoints: <workdir>/align/ckpt, logs: <workdir>/align/logs (docs/training.md).
 """
-from absl import app
 
 from experiments import cli
 
 main = cli.stage_command('align')
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

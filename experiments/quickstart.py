@@ -19,7 +19,9 @@ import os
 import time
 
 import numpy as np
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 _OUT = flags.DEFINE_string('out', 'quickstart', 'output directory')
 _STEPS = flags.DEFINE_integer('steps', None, 'training steps per stage (default: the tiny preset)')
@@ -246,4 +248,4 @@ def write_report(out: str, r: dict):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

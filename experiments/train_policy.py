@@ -3,11 +3,10 @@
 Policy F by imitation (x_i, x_{i+1}) -> oracle primitive; --config.policy.head=abstract trains the VIMA-style baseline (prompt, x_i) -> primitive.
 Checkpoints: <workdir>/policy/ckpt, logs: <workdir>/policy/logs (docs/training.md).
 """
-from absl import app
 
 from experiments import cli
 
 main = cli.stage_command('policy')
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)
