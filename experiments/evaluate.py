@@ -54,6 +54,9 @@ def main(argv):
     c.seeds = tuple(int(s) for s in _SEEDS.value.split(','))
   from experiments.configs import eval as eval_configs
   eval_configs.validate(c)
+  if _CKPT.value and not os.path.isdir(_CKPT.value):
+    # Without this a mistyped or not-yet-written path evaluated fresh weights behind a warning.
+    raise app.UsageError(f'--ckpt_dir {_CKPT.value!r} is not a directory')
   if _RESUME.value and (_SWEEP.value or not _JSON.value):
     raise app.UsageError('--resume continues a plain evaluation from <json>.partial: it needs --json and '
                          'no --sweep')

@@ -652,3 +652,15 @@ def test_merge_evals_per_family_rows_name_each_familys_weights_and_refuse_two_fo
   same = _eval_doc([_merge_outcome('rearrange_then_restore', s, 1) for s in (0, 1)], models=a['models'])
   assert merge_evals.merge([a, same], ['a.json', 'same.json'], per_family=True)['per_family'] == {
       'rearrange': ['a.json', 'same.json']}
+
+
+def test_a_missing_ckpt_dir_is_refused_before_any_work(tmp_path):
+  """A mistyped --ckpt_dir must not evaluate fresh weights (it did, behind a warning)."""
+  import subprocess
+  import sys
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  missing = str(tmp_path / 'no_such_run')
+  r = subprocess.run([sys.executable, '-m', 'experiments.evaluate', '--method', 'abstract', '--ckpt_dir', missing,
+                      '--json', str(tmp_path / 'e.json')], cwd=root, capture_output=True, text=True, timeout=120)
+  assert r.returncode != 0 and 'is not a directory' in r.stderr and missing in r.stderr, r.stderr[-2000:]
+  assert not (tmp_path / 'e.json').exists()
