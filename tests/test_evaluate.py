@@ -664,3 +664,17 @@ def test_a_missing_ckpt_dir_is_refused_before_any_work(tmp_path):
                       '--json', str(tmp_path / 'e.json')], cwd=root, capture_output=True, text=True, timeout=120)
   assert r.returncode != 0 and 'is not a directory' in r.stderr and missing in r.stderr, r.stderr[-2000:]
   assert not (tmp_path / 'e.json').exists()
+
+
+def test_provenance_names_the_tasks_a_dataset_run_read():
+  """A run reading datasets ignores its config's data.tasks: the JSON's data block must show the datasets'
+  tasks (a sweep-trained baseline was listed as trained on rearrange)."""
+  from cotdiff_jax import eval as evallib
+  tc = {'seed': 0, 'data': {'source': 'dataset', 'tasks': ['rearrange'], 'dirs': ['data/sweeps']}}
+  meta = {'stage': 'policy', 'step': 10, 'tasks': ['sweep_without_touching'], 'train_config': tc,
+          'global_batch': 4}
+  prov = evallib._provenance({}, '/x', meta)
+  assert prov['data']['tasks'] == ['sweep_without_touching'] and prov['tasks'] == ['sweep_without_touching']
+  assert tc['data']['tasks'] == ['rearrange'], 'the checkpoint metadata itself is left alone'
+  tc['data']['source'] = 'on_device'
+  assert evallib._provenance({}, '/x', meta)['data']['tasks'] == ['rearrange']

@@ -94,7 +94,10 @@ def _provenance(tree, directory, meta) -> dict:
     out['benchmark_version'] = meta['env_config']['version']   # of the training data
   tc = meta.get('train_config') or {}
   if tc:
-    out['data'] = tc.get('data')
+    data = dict(tc.get('data') or {})
+    if data.get('source') == 'dataset' and meta.get('tasks'):
+      data['tasks'] = list(meta['tasks'])   # the config's data.tasks is unused when datasets are read
+    out['data'] = data
     out['train_seed'] = tc.get('seed')
     # A continued run (train config init_from) counts the steps of the weights it started from.
     out['total_steps'] = (meta.get('steps_before') or 0) + (meta.get('step') or 0)
