@@ -676,5 +676,3 @@ def test_provenance_names_the_tasks_a_dataset_run_read():
   prov = evallib._provenance({}, '/x', meta)
   assert prov['data']['tasks'] == ['sweep_without_touching'] and prov['tasks'] == ['sweep_without_touching']
   assert tc['data']['tasks'] == ['rearrange'], 'the checkpoint metadata itself is left alone'
-  tc['data']['source'] = 'on_device'
-  assert evallib._provenance({}, '/x', meta)['data']['tasks'] == ['rearrange']

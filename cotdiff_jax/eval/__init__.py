@@ -95,8 +95,9 @@ def _provenance(tree, directory, meta) -> dict:
   tc = meta.get('train_config') or {}
   if tc:
     data = dict(tc.get('data') or {})
-    if data.get('source') == 'dataset' and meta.get('tasks'):
-      data['tasks'] = list(meta['tasks'])   # the config's data.tasks is unused when datasets are read
+    if meta.get('tasks'):
+      # What it trained on (source.trained_tasks); the config's data.tasks is unused when datasets are read.
+      data['tasks'] = list(meta['tasks'])
     out['data'] = data
     out['train_seed'] = tc.get('seed')
     # A continued run (train config init_from) counts the steps of the weights it started from.
