@@ -676,3 +676,73 @@ def test_provenance_names_the_tasks_a_dataset_run_read():
   prov = evallib._provenance({}, '/x', meta)
   assert prov['data']['tasks'] == ['sweep_without_touching'] and prov['tasks'] == ['sweep_without_touching']
   assert tc['data']['tasks'] == ['rearrange'], 'the checkpoint metadata itself is left alone'
+
+
+def test_mcnemar_exact_and_the_paired_interval():
+  from math import comb
+  from cotdiff_jax.metrics import stats
+  assert stats.mcnemar_exact(0, 5) == 2 / 32
+  assert stats.mcnemar_exact(1, 4) == 2 * (1 + 5) / 32 == stats.mcnemar_exact(4, 1)
+  assert stats.mcnemar_exact(7, 7) == 1.0 and stats.mcnemar_exact(0, 0) == 1.0
+  assert abs(stats.mcnemar_exact(3, 17) - 2 * sum(comb(20, i) for i in range(4)) / 2 ** 20) < 1e-15
+  assert stats.mcnemar_exact(0, 2000) < 1e-300          # big counts stay exact (integer arithmetic)
+  d, low, high = stats.paired_difference(30, 10, 100)
+  assert abs(d - 0.2) < 1e-12 and low < 0.2 < high
+  # variance of the mean paired difference: (discordant share - d^2) / n
+  assert abs((high - low) / 2 - 1.96 * ((0.4 - 0.04) / 100) ** 0.5) < 1e-12
+  assert stats.paired_difference(0, 0, 50) == (0.0, 0.0, 0.0)
+  with pytest.raises(ValueError):
+    stats.paired_difference(60, 50, 100)
+
+
+def _paired_outcome(task, seed, bits, with_string=True):
+  o = dict(_merge_outcome(task, seed, bits.count('1')), episodes=len(bits))
+  if with_string:
+    o['success_by_episode'] = bits
+  return o
+
+
+def test_compare_pairs_episodes_and_refuses_other_episodes(tmp_path):
+  """Counts per task, family and overall from per-episode successes, from the JSON or from records;
+  refused: other episodes (level), a record of another run, nothing to pair."""
+  from cotdiff_jax.eval import paired, records
+  from experiments import compare
+  a = _eval_doc([_paired_outcome('rearrange', 0, '1100110000'), _paired_outcome('same_shape', 0, '1000000000'),
+                 _paired_outcome('same_shape', 1, '0000000000')], method='cotdiff')
+  b = _eval_doc([_paired_outcome('rearrange', 0, '1010000000'), _paired_outcome('same_shape', 0, '0000000001'),
+                 _paired_outcome('sweep_without_touching', 0, '1111111111')], method='abstract')
+  r = paired.compare(a, b, ('a.json', 'b.json'))
+  assert r['pairs'] == ['rearrange/s0', 'same_shape/s0']
+  assert r['unpaired'] == ['same_shape/s1', 'sweep_without_touching/s0']
+  rea = r['tasks']['rearrange']
+  assert (rea['episodes'], rea['a_successes'], rea['b_successes'], rea['only_a'], rea['only_b']) == (10, 4, 2, 3, 1)
+  assert abs(rea['difference'] - 0.2) < 1e-12 and rea['mcnemar_p'] == 2 * (1 + 4) / 16
+  assert r['families']['rearrange'] == rea, 'the task and its family of the same name stay apart'
+  ov = r['families']['overall']
+  assert (ov['episodes'], ov['only_a'], ov['only_b']) == (20, 4, 2)
+  assert list(r['tasks']) == ['rearrange', 'same_shape'] and list(r['families']) == ['rearrange', 'reasoning', 'overall']
+  # The same from records when the JSON has no per-episode string (evaluations before session 24).
+  old = _eval_doc([_paired_outcome('rearrange', 0, '1100110000', with_string=False)], method='cotdiff')
+  rec = tmp_path / 'rec'
+  ep = np.array([c == '1' for c in '1100110000'])
+  name = records.record_name('cotdiff', 'rearrange', 'L1', 0)
+  rec.mkdir()
+  np.savez(rec / (name + '.npz'), success=ep)       # load_records' format; only 'success' is read
+  (rec / (name + '.json')).write_text(json.dumps({'format': records.FORMAT}))
+  with pytest.raises(ValueError, match='no \\(task, seed\\) pair'):
+    paired.compare(old, b)
+  assert paired.compare(old, b, record_dirs=[str(rec)])['tasks']['rearrange'] == rea
+  wrong = _eval_doc([dict(_paired_outcome('rearrange', 0, '1100110000', with_string=False), successes=5)], method='cotdiff')
+  with pytest.raises(ValueError, match='another run'):
+    paired.compare(wrong, b, record_dirs=[str(rec)])
+  with pytest.raises(ValueError, match='level'):
+    paired.compare(a, dict(b, level='L2'))
+  # The command: a table and a JSON.
+  pa, pb, out = tmp_path / 'a.json', tmp_path / 'b.json', tmp_path / 'cmp.json'
+  pa.write_text(json.dumps(a))
+  pb.write_text(json.dumps(b))
+  assert compare.main([str(pa), str(pb), '--json', str(out)]) == 0
+  assert json.loads(out.read_text())['families']['overall']['only_a'] == 4
+  assert compare.main([str(pa), str(tmp_path / 'a.json')]) == 0
+  pb.write_text(json.dumps(dict(b, level='L2')))
+  assert compare.main([str(pa), str(pb)]) == 2

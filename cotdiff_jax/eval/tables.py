@@ -22,12 +22,19 @@ from envs.tabletop import config as envcfg
 FAMILIES = envcfg.FAMILIES + ('overall',)
 
 
+def success_string(success) -> str:
+  """'0'/'1' per episode, in episode order: what a paired comparison of two methods on the same
+  episodes needs (experiments.compare), at one character an episode in the JSON."""
+  return ''.join('1' if s else '0' for s in np.asarray(success, bool).reshape(-1))
+
+
 def outcome_of(arrays: dict, task: str, seed: int) -> dict:
   valid = np.asarray(arrays['valid'], bool)
   reach = np.asarray(arrays['reach_error'], np.float64)[valid]
   reach = reach[np.isfinite(reach)]
   return {'task': task, 'seed': int(seed), 'episodes': int(arrays['success'].shape[0]),
           'successes': int(np.asarray(arrays['success']).sum()),
+          'success_by_episode': success_string(arrays['success']),
           'actions': int(valid.sum()), 'clipped': int(np.asarray(arrays['clipped'])[valid].sum()),
           'reach_sum': float(reach.sum()), 'reach_count': int(reach.size), **milestones_of(arrays)}
 

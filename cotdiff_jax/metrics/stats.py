@@ -45,3 +45,27 @@ def success_summary(successes_per_seed: Sequence[int], episodes_per_seed: Sequen
   low, high = wilson_interval(int(s.sum()), int(n.sum()), z)
   return dict(mean=mean, std=std, seeds=int(s.size), episodes=int(n.sum()),
               successes=int(s.sum()), wilson_low=low, wilson_high=high)
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+  """Two-sided exact McNemar p-value for two methods run on the same episodes: only_a / only_b are the
+  episodes that only A / only B solved. Under no difference each such episode is A's with probability
+  1/2, so the p-value is a binomial tail; exact at any count, where the chi-square form is not."""
+  if only_a < 0 or only_b < 0:
+    raise ValueError(f'need non-negative counts, got {only_a}, {only_b}')
+  n = only_a + only_b
+  if n == 0:
+    return 1.0
+  tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1))
+  return min(1.0, 2 * tail / 2 ** n)
+
+
+def paired_difference(only_a: int, only_b: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
+  """(difference of success rates A - B, low, high) over n paired episodes, with the normal interval of a
+  paired difference (its variance has only the discordant episodes in it)."""
+  if n <= 0 or only_a < 0 or only_b < 0 or only_a + only_b > n:
+    raise ValueError(f'need 0 <= only_a + only_b <= n and n > 0, got {only_a}, {only_b}, {n}')
+  d = (only_a - only_b) / n
+  var = max((only_a + only_b) / n - d * d, 0.0) / n
+  half = z * math.sqrt(var)
+  return d, d - half, d + half

@@ -1,0 +1,109 @@
+"""Paired comparison of two evaluations on the same episodes (experiments.compare).
+
+Two methods evaluated at the same (task, eval seed, level, benchmark version, episodes) played the same
+episodes, since an episode is a pure function of its key. Comparing them episode by episode is far
+tighter than comparing two Wilson intervals: only the episodes that one method solves and the other
+does not carry information about the difference (McNemar). Per task, per family and overall the
+episodes of every shared (task, seed) pair are pooled; with the same number of episodes per task, the
+pooled rate is evaluate's mean of task rates.
+
+An outcome's per-episode successes come from its `success_by_episode` string (evaluations since
+session 24), else from the per-episode records of `--records` dirs (checked against the outcome's
+success count, so a record of another run is refused).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from cotdiff_jax.eval import records
+from cotdiff_jax.metrics import stats
+from envs.tabletop import config as envcfg
+
+# What must be equal for two evaluations to have played the same episodes.
+SAME_EPISODES = ('level', 'benchmark_version', 'split', 'episodes_per_task_seed')
+
+
+def check_same_episodes(a: dict, b: dict, names=('A', 'B')) -> None:
+  for k in SAME_EPISODES:
+    if a.get(k) != b.get(k):
+      raise ValueError(f'{names[1]}: {k} is {b.get(k)!r}, but {names[0]} has {a.get(k)!r}: not the same episodes')
+
+
+def _bits_from_records(doc: dict, o: dict, dirs) -> np.ndarray | None:
+  name = records.record_name(doc['method'], o['task'], doc['level'], int(o['seed']))
+  for d in dirs:
+    if os.path.isfile(os.path.join(d, name + '.npz')):
+      arrays, _ = records.load_records(d, name)
+      s = np.asarray(arrays['success'], bool).reshape(-1)
+      if s.size != o['episodes'] or int(s.sum()) != o['successes']:
+        raise ValueError(f'{os.path.join(d, name)}: {int(s.sum())} of {s.size} successes, but the evaluation '
+                         f'has {o["successes"]} of {o["episodes"]}: a record of another run')
+      return s
+  return None
+
+
+def per_episode(doc: dict, dirs=()) -> dict:
+  """{(task, seed): bool [episodes]} of every outcome whose per-episode successes are known."""
+  out = {}
+  for o in doc['outcomes']:
+    key = (o['task'], int(o['seed']))
+    if o.get('success_by_episode'):
+      s = np.array([c == '1' for c in o['success_by_episode']], bool)
+      if s.size != o['episodes'] or int(s.sum()) != o['successes']:
+        raise ValueError(f'{key}: success_by_episode does not match the outcome\'s counts')
+      out[key] = s
+    else:
+      s = _bits_from_records(doc, o, dirs)
+      if s is not None:
+        out[key] = s
+  return out
+
+
+def _counts(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+  a = np.concatenate([p[0] for p in pairs])
+  b = np.concatenate([p[1] for p in pairs])
+  only_a, only_b, n = int((a & ~b).sum()), int((~a & b).sum()), int(a.size)
+  d, low, high = stats.paired_difference(only_a, only_b, n)
+  return {'episodes': n, 'a_successes': int(a.sum()), 'b_successes': int(b.sum()), 'only_a': only_a,
+          'only_b': only_b, 'difference': d, 'difference_low': low, 'difference_high': high,
+          'mcnemar_p': stats.mcnemar_exact(only_a, only_b)}
+
+
+def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=()) -> dict:
+  """Per task, family and overall: paired counts, A - B with a 95% interval, exact McNemar p."""
+  check_same_episodes(a, b, names)
+  ea, eb = per_episode(a, record_dirs), per_episode(b, record_dirs)
+  shared = sorted(set(ea) & set(eb), key=lambda k: (envcfg.TASKS.index(k[0]), k[1]))
+  unpaired = sorted((set((o['task'], int(o['seed'])) for o in a['outcomes'])
+                     | set((o['task'], int(o['seed'])) for o in b['outcomes'])) - set(shared))
+  if not shared:
+    raise ValueError('no (task, seed) pair has per-episode successes in both evaluations (evaluate since '
+                     'session 24 writes them; older ones need --records)')
+  # Tasks and families apart: 'rearrange' names both a task and its family.
+  by_task, by_family = {}, {}
+  for key in shared:
+    task = key[0]
+    by_task.setdefault(task, []).append((ea[key], eb[key]))
+    for f in (envcfg.FAMILY_OF_TASK[task], 'overall'):
+      by_family.setdefault(f, []).append((ea[key], eb[key]))
+  families = [f for f in envcfg.FAMILIES if f in by_family] + ['overall']
+  return {'a': {'file': names[0], 'method': a['method']}, 'b': {'file': names[1], 'method': b['method']},
+          **{k: a.get(k) for k in SAME_EPISODES},
+          'pairs': [f'{t}/s{s}' for t, s in shared], 'unpaired': [f'{t}/s{s}' for t, s in unpaired],
+          'tasks': {t: _counts(by_task[t]) for t in envcfg.TASKS if t in by_task},
+          'families': {f: _counts(by_family[f]) for f in families}}
+
+
+def markdown(result: dict) -> str:
+  a, b = result['a']['method'], result['b']['method']
+  lines = [f'| task / family | episodes | {a} | {b} | {a} - {b} (points, 95%) | only {a} | only {b} | McNemar p |',
+           '|---|---|---|---|---|---|---|---|']
+  rows = [(t, r) for t, r in result['tasks'].items()] + [(f'**{f}**', r) for f, r in result['families'].items()]
+  for g, r in rows:
+    n = r['episodes']
+    lines.append(f'| {g} | {n} | {100 * r["a_successes"] / n:.1f} | {100 * r["b_successes"] / n:.1f} | '
+                 f'{100 * r["difference"]:+.1f} [{100 * r["difference_low"]:+.1f}, {100 * r["difference_high"]:+.1f}] | '
+                 f'{r["only_a"]} | {r["only_b"]} | {r["mcnemar_p"]:.2g} |')
+  return '\n'.join(lines)
