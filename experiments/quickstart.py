@@ -122,7 +122,6 @@ def chain_png(path: str, arrays: dict, episode: int = 0, view: int = 0, scale: i
 def run_eval(out: str, c, method: str, episodes: int) -> tuple[dict, dict]:
   from cotdiff_jax import eval as evallib
   from cotdiff_jax.eval import records
-  from experiments import cli
   from experiments.configs import eval as eval_configs
   e = eval_configs.get_config('tiny')
   e.workdir = c.workdir
@@ -176,7 +175,6 @@ def main(argv):
       chain_png(os.path.join(out, 'subgoal_chain.png'), arrays)
   results['eval'] = evals
   results['wall_seconds'] = time.time() - t_start
-  from experiments import cli
   cli.write_json(os.path.join(out, 'quickstart.json'), results)
   write_report(out, results)
   _say(f'done in {results["wall_seconds"] / 60:.1f} min. Read {out}/report.md')
@@ -198,7 +196,6 @@ def _eval_summary(r: dict, arrays: dict) -> dict:
 def small(out: str, train_dir: str, t_start: float):
   """The policy half of the learning check: F trained on oracle data, evaluated with true subgoals."""
   from cotdiff_jax.train import loop
-  from experiments import cli
   c = train_config(out, train_dir, _STEPS.value)
   results = {'small': True, 'steps_per_stage': c.steps, 'train_episodes': _EPISODES.value}
   _say(f'python -m experiments.train_policy --config.workdir={c.workdir} --config.data.source=dataset')

@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-from cotdiff_jax.eval import records
+from cotdiff_jax.eval import records, tables
 from cotdiff_jax.metrics import stats
 from envs.tabletop import config as envcfg
 
@@ -31,16 +31,12 @@ def check_same_episodes(a: dict, b: dict, names=('A', 'B')) -> None:
       raise ValueError(f'{names[1]}: {k} is {b.get(k)!r}, but {names[0]} has {a.get(k)!r}: not the same episodes')
 
 
-def _bits_from_records(doc: dict, o: dict, dirs) -> np.ndarray | None:
+def _record_successes(doc: dict, o: dict, dirs) -> tuple[np.ndarray, str] | None:
   name = records.record_name(doc['method'], o['task'], doc['level'], int(o['seed']))
   for d in dirs:
     if os.path.isfile(os.path.join(d, name + '.npz')):
       arrays, _ = records.load_records(d, name)
-      s = np.asarray(arrays['success'], bool).reshape(-1)
-      if s.size != o['episodes'] or int(s.sum()) != o['successes']:
-        raise ValueError(f'{os.path.join(d, name)}: {int(s.sum())} of {s.size} successes, but the evaluation '
-                         f'has {o["successes"]} of {o["episodes"]}: a record of another run')
-      return s
+      return np.asarray(arrays['success'], bool).reshape(-1), f'{os.path.join(d, name)} (a record of another run?)'
   return None
 
 
@@ -50,14 +46,16 @@ def per_episode(doc: dict, dirs=()) -> dict:
   for o in doc['outcomes']:
     key = (o['task'], int(o['seed']))
     if o.get('success_by_episode'):
-      s = np.array([c == '1' for c in o['success_by_episode']], bool)
-      if s.size != o['episodes'] or int(s.sum()) != o['successes']:
-        raise ValueError(f'{key}: success_by_episode does not match the outcome\'s counts')
-      out[key] = s
+      found = tables.success_array(o['success_by_episode']), f'{key}: success_by_episode'
     else:
-      s = _bits_from_records(doc, o, dirs)
-      if s is not None:
-        out[key] = s
+      found = _record_successes(doc, o, dirs)
+    if found is None:
+      continue
+    s, where = found
+    if s.size != o['episodes'] or int(s.sum()) != o['successes']:
+      raise ValueError(f'{where}: {int(s.sum())} of {s.size} successes, but the evaluation has '
+                       f'{o["successes"]} of {o["episodes"]}')
+    out[key] = s
   return out
 
 

@@ -28,6 +28,11 @@ def success_string(success) -> str:
   return ''.join('1' if s else '0' for s in np.asarray(success, bool).reshape(-1))
 
 
+def success_array(string: str) -> np.ndarray:
+  """bool [episodes] of a success_string."""
+  return np.array([c == '1' for c in string], bool)
+
+
 def outcome_of(arrays: dict, task: str, seed: int) -> dict:
   valid = np.asarray(arrays['valid'], bool)
   reach = np.asarray(arrays['reach_error'], np.float64)[valid]
