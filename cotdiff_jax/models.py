@@ -343,7 +343,8 @@ ABSENT_MEANS = {
     'unet.spatial_align': False, 'unet.attn_pos': False, 'unet.scene_concat': False,
     'unet.start_concat': False,
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
-    'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False}
+    'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
+    'abstract.width': 0}
 
 
 def model_option(cfg, dotted: str):
@@ -378,6 +379,12 @@ def prompt_image_grid(cfg) -> tuple:
   return tuple(int(g) for g in model_option(cfg, 'prompt.image_grid'))
 
 
+def abstract_width(cfg) -> int:
+  """The abstract planner's token width: abstract.width, or the planner's token_width when 0 (the
+  default, and what configs saved before the key existed mean)."""
+  return int(model_option(cfg, 'abstract.width')) or int(cfg.token_width)
+
+
 def make_models(cfg) -> Models:
   dt = layers.compute_dtype(cfg.dtype)
   nv = len(cfg.views)
@@ -395,7 +402,7 @@ def make_models(cfg) -> Models:
   if spatial and 'top' not in tuple(cfg.views):
     raise ValueError(f'abstract.spatial=True needs the top view, model views are {tuple(cfg.views)}')
   abstract = policy.AbstractPlanner(
-      nv, cfg.vocab_size, cfg.prompt_len, cfg.token_width, cfg.vision.patch, a.vision_depth, a.prompt_depth,
+      nv, cfg.vocab_size, cfg.prompt_len, abstract_width(cfg), cfg.vision.patch, a.vision_depth, a.prompt_depth,
       a.fusion_depth, cfg.heads, cfg.prompt.max_images, p.hidden, p.bins_x, p.bins_y, p.bins_yaw, dt,
       spatial=spatial, heatmap_view=tuple(cfg.views).index('top') if spatial else 0,
       image_grid=prompt_image_grid(cfg), patch_grid=vision.patch_grid(cfg.height, cfg.width, cfg.vision.patch))

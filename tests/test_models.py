@@ -298,6 +298,23 @@ def test_config_validation_names_field():
   assert model_config('default').preset == 'gpu'
 
 
+def test_abstract_width_sets_its_own_token_width_and_absent_means_the_planners():
+  """abstract.width widens the baseline (its parameter count can then match the planner + F's); a
+  config saved before the key existed builds the model it was trained as."""
+  def abstract_shapes(cfg):
+    return jax.eval_shape(models_lib.make_models(cfg).init_abstract, jax.random.PRNGKey(0))
+  count = lambda tree: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
+  c = model_config('tiny')
+  base = abstract_shapes(c)
+  old = model_config('tiny')
+  del old.abstract['width']
+  assert jax.tree.map(lambda x: x.shape, abstract_shapes(old)) == jax.tree.map(lambda x: x.shape, base)
+  c.abstract.width = 2 * c.token_width
+  wide = abstract_shapes(c)
+  assert wide['readout'].shape == (1, 1, 2 * c.token_width)
+  assert count(wide) > 2 * count(base)
+
+
 @pytest.mark.parametrize('dilations,reach', [((1, 1, 1), 3), ((1, 2, 4, 8), 15)])
 def test_heatmap_receptive_field(dilations, reach):
   """Row r of the pick-x logits depends on exactly the input rows within the convs' reach of r (one bin

@@ -135,6 +135,7 @@ def test_stage2_refuses_incompatible_stage1_checkpoint(tmp_path):
     ('data.tasks', ('nope',), 'data.tasks'),
     ('diffusion.ema_decay', 1.0, r'diffusion.ema_decay=1.0 is invalid; allowed: \[0, 1\)'),
     ('model.height', 64, 'model.height=64 .*env.height=32'),
+    ('model.abstract.width', 17, r'abstract.width=17 is invalid; allowed: 0 \(= token_width\) or \[16, 1024\] divisible by heads'),
 ])
 def test_config_validation_names_the_field(field, value, match):
   c = tiny()

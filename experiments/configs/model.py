@@ -82,8 +82,10 @@ def _base() -> ml_collections.ConfigDict:
   # abstract.spatial: pick / place xy pointed at by the fused top-view patch tokens (nn/policy.PatchPointer)
   # rather than read from the readout token, which memorises positions (tiny A/B, docs/training.md,
   # session 9: 0.0% -> 3.5%). An absent key (configs saved before it existed) means False.
+  # abstract.width: its token width, 0 = token_width (the planner's); a wider one matches the baseline's
+  # parameter count to cotdiff's planner + policy (issue 5's comparable counts).
   c.abstract = ml_collections.ConfigDict(dict(vision_depth=1, prompt_depth=2, fusion_depth=3, spatial=True,
-                                              push_target='block'))
+                                              push_target='block', width=0))
   return c
 
 
@@ -144,6 +146,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     group, name = f.split('.')
     if not lo <= c[group][name] <= hi:
       bad(f, c[group][name], f'[{lo}, {hi}]')
+  aw = c.abstract.get('width', 0)
+  if not isinstance(aw, int) or not (aw == 0 or 16 <= aw <= 1024) or (aw and aw % c.heads):
+    bad('abstract.width', aw, f'0 (= token_width) or [16, 1024] divisible by heads={c.heads}')
   if not isinstance(c.abstract.get('spatial', False), bool):
     bad('abstract.spatial', c.abstract.spatial, 'True or False')
   if c.abstract.get('spatial', False) and 'top' not in views:
