@@ -30,9 +30,11 @@ def chains(task, start, count, level='L1', split='train', seed=0):
   return jax.tree.map(np.asarray, run(keys))
 
 
-# One task per family in the default run (the longest chain of each, and rearrange, whose rollout the
-# tests below compile anyway); the others under -m slow. The kinematic oracle tests cover every task.
-IN_DEFAULT_RUN = ('rearrange', 'pick_in_order_then_restore', 'sweep_without_touching')
+# One task per primitive in the default run: rearrange (pick-place; the tests below compile its rollout
+# anyway) and sweep_without_touching (push, the longest constraints chain); the others under -m slow.
+# The kinematic oracle tests cover every task's plan, so a reasoning task here would add only a ~100 s
+# compile of the same pick-place physics to CI.
+IN_DEFAULT_RUN = ('rearrange', 'sweep_without_touching')
 
 
 @pytest.mark.parametrize('task', [t if t in IN_DEFAULT_RUN else pytest.param(t, marks=pytest.mark.slow)
