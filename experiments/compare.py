@@ -1,6 +1,6 @@
 """Paired comparison of two methods on the same episodes.
 
-  python -m experiments.compare A.json B.json [--records DIR ...] [--json OUT]
+  python -m experiments.compare A.json B.json [--records DIR ...] [--labels A,B] [--json OUT]
 
 A and B are experiments.evaluate (or merge_evals) JSON files of the same level, benchmark version, split
 and episodes per (task, seed); the (task, seed) pairs both have are compared episode by episode
@@ -21,6 +21,9 @@ def main(argv=None) -> int:
   ap.add_argument('b', help='experiments.evaluate --json file (method B)')
   ap.add_argument('--records', action='append', default=[],
                   help='a per-episode records dir (evaluate --records) for outcomes without per-episode successes')
+  ap.add_argument('--labels', default=None, metavar='A,B',
+                  help="the table's names of A and B (default: the methods, or the file names when both "
+                       'are one method)')
   ap.add_argument('--json', default=None, help='write the comparison here')
   args = ap.parse_args(argv)
   from cotdiff_jax.eval import paired
@@ -28,8 +31,14 @@ def main(argv=None) -> int:
   for p in (args.a, args.b):
     with open(p) as f:
       docs.append(json.load(f))
+  labels = None
+  if args.labels is not None:
+    labels = tuple(x.strip() for x in args.labels.split(','))
+    if len(labels) != 2 or not all(labels):
+      print(f'compare: --labels must be two names separated by a comma, got {args.labels!r}', file=sys.stderr)
+      return 2
   try:
-    result = paired.compare(docs[0], docs[1], (args.a, args.b), args.records)
+    result = paired.compare(docs[0], docs[1], (args.a, args.b), args.records, labels)
   except ValueError as e:
     print(f'compare: {e}', file=sys.stderr)
     return 2

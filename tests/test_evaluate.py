@@ -744,5 +744,13 @@ def test_compare_pairs_episodes_and_refuses_other_episodes(tmp_path):
   assert compare.main([str(pa), str(pb), '--json', str(out)]) == 0
   assert json.loads(out.read_text())['families']['overall']['only_a'] == 4
   assert compare.main([str(pa), str(tmp_path / 'a.json')]) == 0
+  # Columns are named by method, by file when both are one method, or as told.
+  assert paired.markdown(r).startswith('| task / family | episodes | cotdiff | abstract |')
+  same = paired.compare(a, dict(b, method='cotdiff'), ('runs/wide.json', 'runs/narrow.json'))
+  assert (same['a']['label'], same['b']['label']) == ('wide', 'narrow')
+  assert '| wide - narrow (points, 95%) |' in paired.markdown(same)
+  assert compare.main([str(pa), str(pb), '--labels', 'ours,theirs', '--json', str(out)]) == 0
+  assert json.loads(out.read_text())['b']['label'] == 'theirs'
+  assert compare.main([str(pa), str(pb), '--labels', 'ours']) == 2
   pb.write_text(json.dumps(dict(b, level='L2')))
   assert compare.main([str(pa), str(pb)]) == 2

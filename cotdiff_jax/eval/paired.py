@@ -69,8 +69,18 @@ def _counts(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
           'mcnemar_p': stats.mcnemar_exact(only_a, only_b)}
 
 
-def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=()) -> dict:
-  """Per task, family and overall: paired counts, A - B with a 95% interval, exact McNemar p."""
+def default_labels(a: dict, b: dict, names=('A', 'B')) -> tuple[str, str]:
+  """The methods' names, or the files' names when both are one method (two models of a method, an
+  ablation), so that the table's columns can be told apart."""
+  if a['method'] != b['method']:
+    return a['method'], b['method']
+  stems = tuple(os.path.splitext(os.path.basename(n))[0] for n in names)
+  return stems if stems[0] != stems[1] else ('A', 'B')
+
+
+def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=(), labels=None) -> dict:
+  """Per task, family and overall: paired counts, A - B with a 95% interval, exact McNemar p. labels:
+  the two columns' names (default_labels when None)."""
   check_same_episodes(a, b, names)
   ea, eb = per_episode(a, record_dirs), per_episode(b, record_dirs)
   shared = sorted(set(ea) & set(eb), key=lambda k: (envcfg.TASKS.index(k[0]), k[1]))
@@ -87,7 +97,11 @@ def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=()) -> dict:
     for f in (envcfg.FAMILY_OF_TASK[task], 'overall'):
       by_family.setdefault(f, []).append((ea[key], eb[key]))
   families = [f for f in envcfg.FAMILIES if f in by_family] + ['overall']
-  return {'a': {'file': names[0], 'method': a['method']}, 'b': {'file': names[1], 'method': b['method']},
+  la, lb = labels or default_labels(a, b, names)
+  if la == lb:
+    raise ValueError(f'the two columns need different labels, got {la!r} twice')
+  return {'a': {'file': names[0], 'method': a['method'], 'label': la},
+          'b': {'file': names[1], 'method': b['method'], 'label': lb},
           **{k: a.get(k) for k in SAME_EPISODES},
           'pairs': [f'{t}/s{s}' for t, s in shared], 'unpaired': [f'{t}/s{s}' for t, s in unpaired],
           'tasks': {t: _counts(by_task[t]) for t in envcfg.TASKS if t in by_task},
@@ -95,7 +109,7 @@ def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=()) -> dict:
 
 
 def markdown(result: dict) -> str:
-  a, b = result['a']['method'], result['b']['method']
+  a, b = (result[k].get('label', result[k]['method']) for k in ('a', 'b'))
   lines = [f'| task / family | episodes | {a} | {b} | {a} - {b} (points, 95%) | only {a} | only {b} | McNemar p |',
            '|---|---|---|---|---|---|---|---|']
   rows = [(t, r) for t, r in result['tasks'].items()] + [(f'**{f}**', r) for f, r in result['families'].items()]
