@@ -303,7 +303,6 @@ def test_abstract_width_sets_its_own_token_width_and_absent_means_the_planners()
   config saved before the key existed builds the model it was trained as."""
   def abstract_shapes(cfg):
     return jax.eval_shape(models_lib.make_models(cfg).init_abstract, jax.random.PRNGKey(0))
-  count = lambda tree: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
   c = model_config('tiny')
   base = abstract_shapes(c)
   old = model_config('tiny')
@@ -312,7 +311,7 @@ def test_abstract_width_sets_its_own_token_width_and_absent_means_the_planners()
   c.abstract.width = 2 * c.token_width
   wide = abstract_shapes(c)
   assert wide['readout'].shape == (1, 1, 2 * c.token_width)
-  assert count(wide) > 2 * count(base)
+  assert layers.num_params(wide) > 2 * layers.num_params(base)
 
 
 @pytest.mark.parametrize('dilations,reach', [((1, 1, 1), 3), ((1, 2, 4, 8), 15)])

@@ -140,7 +140,3 @@ def make_update_fn(loss_fn: LossFn, optimizer: optax.GradientTransformation, ema
 def _global_norm(tree) -> jax.Array:
   tree_norm = getattr(getattr(optax, 'tree', None), 'norm', None)   # optax >= 0.2.5
   return tree_norm(tree) if tree_norm is not None else optax.global_norm(tree)
-
-
-def count_params(tree) -> int:
-  return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
