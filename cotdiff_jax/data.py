@@ -14,6 +14,8 @@ A transition batch is what every training stage consumes:
   action      f32 [B, 6]            oracle primitive i
   push        bool [B]              the episode's task pushes (its action is a spatula push)
   yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
+  ximag       u8  [B, V, H, W, 3]   the planner's teacher-forced subgoal of step i; only where every
+                                    chain holds IMAGINED_FIELD (experiments.imagine_subgoals)
 
 Only successful oracle episodes are used, and only valid steps. Everything is jittable so that on the
 GPU the whole pipeline (rollout -> transitions) stays on device.
@@ -29,6 +31,9 @@ from envs.tabletop import assets
 CHAIN_FIELDS = ('frames', 'change_mask', 'action_valid', 'actions', 'moved', 'prompt_tokens',
                 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask', 'sub_tokens', 'sub_img_ref',
                 'sub_mask', 'shape', 'success')
+# Optional chain field u8 [E, N, V, H, W, 3]: subgoal k = E(x_0, x_k, P), written by
+# experiments.imagine_subgoals so that F can train on the subgoals it will be given (policy.imagined).
+IMAGINED_FIELD = 'planner_subgoals'
 
 
 def pad_bank(chains: dict, size: int) -> dict:
@@ -57,7 +62,7 @@ def pad_steps(chains: dict, n: int) -> dict:
       a = chains[k]
       out[k] = xp.concatenate([a, xp.repeat(a[:, -1:], n - cur, 1)], 1)
   for k in ('change_mask', 'action_valid', 'actions', 'moved', 'sub_tokens', 'sub_img_ref', 'sub_mask',
-            'unsettled', 'clipped'):
+            'unsettled', 'clipped', IMAGINED_FIELD):
     if k in chains:
       a = chains[k]
       out[k] = xp.concatenate([a, xp.zeros((a.shape[0], n - cur) + a.shape[2:], a.dtype)], 1)
@@ -71,9 +76,13 @@ def concat_chains(parts: list[dict], push=None) -> dict:
   push = [False] * len(parts) if push is None else list(push)
   if len(push) != len(parts):
     raise ValueError(f'push has {len(push)} flags for {len(parts)} parts')
+  imagined = [IMAGINED_FIELD in p for p in parts]
+  if any(imagined) and not all(imagined):
+    raise ValueError(f'{sum(imagined)} of {len(parts)} chains hold {IMAGINED_FIELD}; mix all or none')
+  fields = CHAIN_FIELDS + ((IMAGINED_FIELD,) if all(imagined) else ())
   size = max(p['bank_images'].shape[1] for p in parts)
   n = max(p['actions'].shape[1] for p in parts)
-  parts = [pad_steps(pad_bank({k: p[k] for k in CHAIN_FIELDS}, size), n) for p in parts]
+  parts = [pad_steps(pad_bank({k: p[k] for k in fields}, size), n) for p in parts]
   xp = jnp if isinstance(parts[0]['actions'], jax.Array) else np
   # shape/active have K per family; the batch only needs the moved object's symmetry, precompute it
   sym = [moved_symmetry(p) for p in parts]
@@ -81,7 +90,7 @@ def concat_chains(parts: list[dict], push=None) -> dict:
   parts = [dict(p, moved=xp.concatenate(
       [p['moved'], xp.zeros(p['moved'].shape[:-1] + (k_max - p['moved'].shape[-1],), bool)], -1))
       for p in parts]
-  out = {k: xp.concatenate([p[k] for p in parts], 0) for k in CHAIN_FIELDS if k != 'shape'}
+  out = {k: xp.concatenate([p[k] for p in parts], 0) for k in fields if k != 'shape'}
   out['step_symmetry'] = xp.concatenate(sym, 0)
   out['push'] = xp.concatenate([xp.full((p['actions'].shape[0],), bool(f)) for p, f in zip(parts, push)], 0)
   return out
@@ -107,7 +116,8 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
   e, i = idx // e_n[1], idx % e_n[1]
   frames = chains['frames']
   sym = chains['step_symmetry'] if 'step_symmetry' in chains else moved_symmetry(chains)
-  return {
+  extra = {'ximag': chains[IMAGINED_FIELD][e, i]} if IMAGINED_FIELD in chains else {}
+  return {**extra,
       'x0': frames[e, 0], 'xi': frames[e, i], 'xnext': frames[e, i + 1],
       'change_mask': chains['change_mask'][e, i], 'step': i.astype(jnp.int32),
       'prompt_tokens': chains['prompt_tokens'][e], 'prompt_img_ref': chains['prompt_img_ref'][e],

@@ -78,3 +78,61 @@ def test_oracle_stats_count_every_episode_and_merge():
   m = rollout.merge_oracle_stats([s, s])
   assert m['episodes'] == 6 and m['failures'] == {'step_limit': 2}
   assert m['oracle_success_rate'] == s['oracle_success_rate'] and m['mean_oracle_steps'] == 3.0
+
+
+def test_planner_subgoals_travel_only_when_every_part_has_them():
+  import jax
+  a, b = _chain(2, 3, 4, 5, seed=1), _chain(3, 5, 4, 5, seed=2)
+  for p, seed in ((a, 3), (b, 4)):
+    p[datalib.IMAGINED_FIELD] = np.random.default_rng(seed).integers(
+        0, 255, p['frames'][:, 1:].shape, np.uint8)
+  assert datalib.IMAGINED_FIELD not in datalib.concat_chains([_chain(2, 3, 4, 5), _chain(1, 3, 4, 5)])
+  with pytest.raises(ValueError, match='1 of 2 chains hold planner_subgoals'):
+    datalib.concat_chains([a, _chain(1, 3, 4, 5)])
+  out = datalib.concat_chains([a, b])
+  got = out[datalib.IMAGINED_FIELD]
+  assert got.shape == (5, 5) + a['frames'].shape[2:]
+  np.testing.assert_array_equal(got[:2, :3], a[datalib.IMAGINED_FIELD])
+  assert not got[:2, 3:].any()                       # padded steps hold no subgoal
+  batch = datalib.sample_transitions(datalib.to_device(out), jax.random.PRNGKey(0), 32)
+  # Each transition's imagined subgoal is its own (episode, step)'s: find it by its action.
+  acts = out['actions'].reshape(-1, 6)
+  idx = (np.asarray(batch['action'])[:, None] == acts[None]).all(-1).argmax(-1)
+  np.testing.assert_array_equal(np.asarray(batch['ximag']), got.reshape((-1,) + got.shape[2:])[idx])
+  assert 'ximag' not in datalib.sample_transitions(datalib.to_device(datalib.concat_chains([_chain(2, 3, 4, 5)])),
+                                                   jax.random.PRNGKey(0), 4)
+
+
+def test_policy_subgoal_mixes_true_and_imagined_by_share():
+  import jax
+  import jax.numpy as jnp
+  from cotdiff_jax.train import stages
+  true = jnp.zeros((400, 1, 2, 2, 3), jnp.uint8)
+  batch = {'xnext': true, 'ximag': true + 7}
+  key = jax.random.PRNGKey(3)
+  assert stages.policy_subgoal(batch, key, 0.0) is true
+  np.testing.assert_array_equal(stages.policy_subgoal(batch, key, 1.0), batch['ximag'])
+  mixed = np.asarray(stages.policy_subgoal(batch, key, 0.25))
+  share = (mixed[:, 0, 0, 0, 0] == 7).mean()
+  assert 0.15 < share < 0.35 and ((mixed == 0) | (mixed == 7)).all()
+  assert (mixed.reshape(400, -1) == mixed.reshape(400, -1)[:, :1]).all()   # whole images, not pixels
+  np.testing.assert_array_equal(mixed, stages.policy_subgoal(batch, key, 0.25))
+  with pytest.raises(ValueError, match='imagine_subgoals'):
+    stages.policy_subgoal({'xnext': true}, key, 0.5)
+
+
+def test_imagined_shard_stops_at_the_last_step_any_episode_made():
+  from experiments import imagine_subgoals as im
+  chain = _chain(3, 5, 4, 5)
+  chain['action_valid'][:] = False
+  chain['action_valid'][0, :2] = chain['action_valid'][1, :1] = True
+  calls = []
+
+  def generate(params, c, keys, mode):
+    calls.append((c['frames'].shape[1], mode, len(keys)))
+    return np.full((3, c['frames'].shape[1] - 1) + c['frames'].shape[2:], 9, np.uint8)
+  out = im.shard_subgoals(generate, None, chain, 32, seed=0)
+  assert calls == [(3, 'teacher_forced', 3)] and out.shape == (3, 5) + chain['frames'].shape[2:]
+  assert (out[:, :2] == 9).all() and not out[:, 2:].any()
+  chain['action_valid'][:] = False
+  assert not im.shard_subgoals(generate, None, chain, 0, seed=0).any() and len(calls) == 1

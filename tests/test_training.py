@@ -136,6 +136,8 @@ def test_stage2_refuses_incompatible_stage1_checkpoint(tmp_path):
     ('diffusion.ema_decay', 1.0, r'diffusion.ema_decay=1.0 is invalid; allowed: \[0, 1\)'),
     ('model.height', 64, 'model.height=64 .*env.height=32'),
     ('model.abstract.width', 17, r'abstract.width=17 is invalid; allowed: 0 \(= token_width\) or \[16, 1024\] divisible by heads'),
+    ('policy.imagined', 1.5, r'policy.imagined=1.5 is invalid; allowed: \[0, 1\]'),
+    ('policy.imagined', 0.5, "policy.imagined=0.5 .*unless data.dirs are datasets"),
 ])
 def test_config_validation_names_the_field(field, value, match):
   c = tiny()
@@ -146,6 +148,25 @@ def test_config_validation_names_the_field(field, value, match):
   node[leaf] = value
   with pytest.raises(ValueError, match=match):
     T.validate(c)
+
+
+def test_imagined_subgoals_need_datasets_that_hold_them(tmp_path):
+  from envs import dataset
+  from envs.tabletop import config as envcfg
+  plain = tmp_path / 'plain'
+  plain.mkdir()
+  meta = dataset.make_meta(envcfg.env_config('rearrange', 'L1'), 'train', 0, 1, 1)
+  dataset.write_json(str(plain / dataset.META), dict(meta, fields={'frames': {'dtype': 'uint8', 'shape': [1]}}))
+  c = tiny(tmp_path)
+  c.data.dirs = (str(plain),)
+  c.policy.imagined = 0.5
+  with pytest.raises(ValueError, match=f'policy.imagined=0.5 .*without planner_subgoals \\({plain}'):
+    T.validate(c)
+  c.policy.head = 'abstract'
+  with pytest.raises(ValueError, match="unless policy.head is 'policy'"):
+    T.validate(c)
+  c.policy.imagined = 0.0
+  T.validate(c)
 
 
 def test_both_eq2_terms_off_is_refused():

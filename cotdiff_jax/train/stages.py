@@ -138,15 +138,27 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
   return loss_fn
 
 
-def make_policy_loss(models, head: str = 'policy'):
-  """Imitation of the oracle primitive: 'policy' F(x_i, x_{i+1}); 'abstract' (prompt, x_i)."""
+def policy_subgoal(batch: dict, rng, imagined: float):
+  """F's subgoal per example: the planner's (batch['ximag']) with probability `imagined`, else the true
+  x_{i+1}. Why: in the closed loop F acts on the planner's subgoals, which at small scale are blurred
+  and misplaced versions of the keyframes F was trained on (docs/training.md, session 26)."""
+  if imagined <= 0.0:
+    return batch['xnext']
+  if 'ximag' not in batch:
+    raise ValueError('policy.imagined > 0 needs chains with planner subgoals (experiments.imagine_subgoals)')
+  pick = jax.random.bernoulli(rng, imagined, (batch['xnext'].shape[0],))
+  return jnp.where(pick[:, None, None, None, None], batch['ximag'], batch['xnext'])
+
+
+def make_policy_loss(models, head: str = 'policy', imagined: float = 0.0):
+  """Imitation of the oracle primitive: 'policy' F(x_i, x_{i+1}) (x_{i+1} the planner's for a share
+  `imagined` of the examples, policy_subgoal); 'abstract' (prompt, x_i)."""
   if head not in ('policy', 'abstract'):
     raise ValueError(f"policy head must be 'policy' or 'abstract', got {head!r}")
 
   def loss_fn(params, batch, rng):
-    del rng
     if head == 'policy':
-      logits = models.policy_apply(params, batch['xi'], batch['xnext'])
+      logits = models.policy_apply(params, batch['xi'], policy_subgoal(batch, rng, imagined))
     else:
       logits = models.abstract_apply(params, batch['xi'], Prompt.from_batch(batch))
     logits = jax.tree.map(lambda x: x.astype(jnp.float32), logits)
@@ -170,7 +182,7 @@ def make_loss(stage: str, models, c):
                                subprompt=c.diffusion.variant == 'susie_subprompt',
                                change_weight=float(c.diffusion.get('change_weight', 0.0)))
   if stage == 'policy':
-    return make_policy_loss(models, c.policy.head)
+    return make_policy_loss(models, c.policy.head, float(c.policy.get('imagined', 0.0)))
   raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")
 
 

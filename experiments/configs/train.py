@@ -79,7 +79,10 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
       grid_every=100,               # PNG grid of generated chains vs ground truth (0 = off)
       grid_episodes=2,
   ))
-  c.policy = ml_collections.ConfigDict(dict(head='policy', ema_decay=0.99))
+  # imagined: the share of F's training examples whose subgoal is the planner's teacher-forced one
+  # (the dataset's planner_subgoals, experiments.imagine_subgoals) instead of the true next keyframe;
+  # 0 = the paper's recipe (true keyframes only).
+  c.policy = ml_collections.ConfigDict(dict(head='policy', ema_decay=0.99, imagined=0.0))
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
@@ -128,6 +131,26 @@ def pipeline_stage(c, name: str, steps: int | None = None):
   if name == 'policy':
     s.policy.head = 'policy'
   return name, s
+
+
+def validate_imagined(c, bad) -> None:
+  """policy.imagined in [0, 1]; above 0 only for F's head, on datasets that hold planner subgoals."""
+  share = c.policy.get('imagined', 0.0)
+  if not 0.0 <= share <= 1.0:
+    bad('policy.imagined', share, '[0, 1] (0 = true keyframes only)')
+  if share == 0.0:
+    return
+  if c.policy.head != 'policy':
+    bad('policy.imagined', share, "0 unless policy.head is 'policy' (the abstract baseline sees no subgoal)")
+  if c.data.source == 'ondevice' or not c.data.dirs:
+    bad('policy.imagined', share, "0 unless data.dirs are datasets (planner subgoals come from "
+        'experiments.imagine_subgoals)')
+  from cotdiff_jax.data import IMAGINED_FIELD as FIELD
+  from envs import dataset
+  lacking = [d for d in c.data.dirs if FIELD not in dataset.open_meta(d)['fields']]
+  if lacking:
+    bad('policy.imagined', share, f'0 for data.dirs without {FIELD} ({", ".join(lacking)}; write them '
+        'with experiments.imagine_subgoals)')
 
 
 def stage_dirs(c, stage: str) -> tuple[str, str]:
@@ -214,6 +237,7 @@ def validate(c, stage: str | None = None) -> None:
     bad('diffusion.grid_episodes', s2.grid_episodes, '[1, 16]')
   if c.policy.head not in POLICY_HEADS:
     bad('policy.head', c.policy.head, POLICY_HEADS)
+  validate_imagined(c, bad)
   for sec in ('align', 'diffusion', 'policy'):
     if not 0.0 <= c[sec].ema_decay < 1.0:
       bad(f'{sec}.ema_decay', c[sec].ema_decay, '[0, 1)')

@@ -1,0 +1,110 @@
+"""How far F's primitive lands from the oracle's when F is given the planner's teacher-forced subgoal
+instead of the true next keyframe: it splits a cotdiff failure into "the planner drew the wrong goal"
+and "F cannot read the goal the planner drew".
+
+  python -m experiments.diagnostics.policy_on_subgoals --ckpt_dir releases/cpu_tiny_constraints \
+      --task family:constraints --episodes 50 --seed 7 [--policy_dir DIR ...] [--json FILE]
+
+Over oracle episodes of the eval split (seed --seed; pick one no table reports when the result steers
+a choice), at every step the oracle made: subgoal = E(x_0, x_k, P) (the closed loop's sampler and
+keys) and F's primitive decoded as the closed loop decodes it (separation, least push travel), once
+from (x_k, subgoal) and once from (x_k, x_{k+1}). Per task and source it prints the median distance of
+F's start (pick, push start) and end (place, push end) xy to the oracle's, in metres, and the share
+of steps with both within --tol. --policy_dir (repeatable) scores other Fs (each a checkpoint or release
+dir) on the same subgoals, instead of --ckpt_dir's.
+"""
+from __future__ import annotations
+
+import json
+
+from absl import app, flags
+
+from cotdiff_jax import eval as evallib
+from experiments import cli
+
+_CONFIG = cli.define_config('eval')
+_TASK = flags.DEFINE_string('task', 'family:constraints', "task, comma list, family or 'all'")
+_EPISODES = flags.DEFINE_integer('episodes', 50, 'eval episodes per task (one batch)')
+_SEED = flags.DEFINE_integer('seed', 7, 'evaluation seed (eval split)')
+_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with the planner and F')
+_POLICY = flags.DEFINE_multi_string('policy_dir', [], 'F from here instead of --ckpt_dir (repeatable)')
+_TOL = flags.DEFINE_float('tol', 0.03, 'm: a start or end this close to the oracle\'s counts as right')
+_JSON = flags.DEFINE_string('json', None, 'write the rows here')
+
+
+def endpoint_errors(action, oracle):
+  """(start, end) xy distances f32 [M] of actions f32 [M, 6] to the oracle's."""
+  import numpy as np
+  action, oracle = np.asarray(action), np.asarray(oracle)
+  return (np.linalg.norm(action[:, 0:2] - oracle[:, 0:2], axis=-1),
+          np.linalg.norm(action[:, 3:5] - oracle[:, 3:5], axis=-1))
+
+
+def summarise(action, oracle, tol: float) -> dict:
+  import numpy as np
+  start, end = endpoint_errors(action, oracle)
+  return dict(start_median=float(np.median(start)), end_median=float(np.median(end)),
+              both_within_tol=float(np.mean((start <= tol) & (end <= tol))), n=int(start.size))
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
+  c.tasks = evallib.parse_tasks(_TASK.value)
+  from experiments.configs import eval as eval_configs
+  eval_configs.validate(c)
+  import jax
+  import numpy as np
+  from cotdiff_jax import planner as planner_lib
+  from cotdiff_jax.eval import chains as chainlib
+  from envs import rollout
+  models, params, prov = evallib.load_everything(c, ('planner', 'policy'))
+  policies = []
+  for d in _POLICY.value or [None]:
+    if d is not None:
+      c.ckpt.policy = d
+      _, p, pv = evallib.load_everything(c, ('policy',))
+    else:
+      p, pv = params, prov
+    if pv['policy']['source'] == 'fresh':
+      raise app.UsageError(f'no policy checkpoint or release in {d or c.workdir!r}')
+    policies.append((d or c.workdir, p['policy'], pv['policy']))
+  if prov['planner']['source'] == 'fresh':
+    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
+  settings = evallib.settings_from_config(c)
+  generate = chainlib.make_generator(models, settings)
+  push_travel = evallib.push_travel_for(c.decode_push_travel, models, 'cotdiff')
+  keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
+  rows = []
+  for task in c.tasks:
+    env = eval_configs.make_eval_env(c, task, c.level)
+    chain = jax.device_get(rollout.make_rollout_fn(env)(
+        rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
+    loop = planner_lib.make_closed_loop(env, models, 'cotdiff', settings, separation=c.decode_separation,
+                                        retry_radius=c.decode_retry, push_travel=push_travel)
+    act = jax.jit(lambda pp, obs, goal: loop._decode(models.policy_apply(pp, obs, goal), None, 'policy'))
+    gen = generate(params['planner'], chain, keys, 'teacher_forced')
+    valid = np.asarray(chain['action_valid']).astype(bool)
+    frames = np.asarray(chain['frames'])
+    obs, true = frames[:, :-1][valid], frames[:, 1:][valid]
+    oracle = np.asarray(chain['actions'])[valid]
+    for name, pparams, _ in policies:
+      for source, goal in (('planner', gen[valid]), ('true', true)):
+        row = dict(task=task, policy=name, subgoal=source,
+                   **summarise(act(pparams, obs, goal), oracle, _TOL.value))
+        rows.append(row)
+        print(f"[policy_on_subgoals] {task} F {name} {source:7s}: start {row['start_median']:.3f} m, end "
+              f"{row['end_median']:.3f} m (medians), both within {_TOL.value} m {row['both_within_tol']:.1%}, "
+              f"n {row['n']}", flush=True)
+  if _JSON.value:
+    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
+                                 'device': cli.device_description(), 'eval_seed': _SEED.value,
+                                 'episodes_per_task': c.episodes, 'tol': _TOL.value,
+                                 'planner': prov['planner'], 'policies': {n: pv for n, _, pv in policies},
+                                 'rows': rows})
+    print(f'wrote {_JSON.value}')
+
+
+if __name__ == '__main__':
+  cli.run(main)
