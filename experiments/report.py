@@ -19,6 +19,7 @@ Figures are drawn with numpy and written with envs.tabletop.render.write_png (no
 from __future__ import annotations
 
 import argparse
+import collections
 import glob
 import json
 import os
@@ -104,6 +105,10 @@ def success_table(evals: list[dict], level: str) -> str:
   head = ('| method | benchmark | views | ' + ' | '.join(FAMILY_COLS) + ' | Wilson 95% (overall) | episodes | seeds '
           '| params | train steps | clipped | reach err (m) |')
   lines = [head, '|' + '---|' * (head.count('|') - 1)]
+  # Rows that would read alike (one method, both per-family or not, one benchmark: a wider baseline, an
+  # ablation) are told apart by their file's name.
+  name = lambda e: f"{e['method']}{' (per-family models)' if e.get('per_family') else ''}"
+  same = collections.Counter((name(e), benchmark_of(e)) for e in rows)
   # Rows of one method on two benchmark versions are different rows (episodes differ), newest first.
   for e in sorted(rows, key=lambda e: (e['method'], _version_sort_key(benchmark_of(e)))):
     fam = e['summary']['families']
@@ -115,8 +120,11 @@ def success_table(evals: list[dict], level: str) -> str:
     steps = ', '.join(f"{w}: {m.get('total_steps') or m.get('step', 'fresh' if m.get('source') == 'fresh' else '?')}"
                       for w, m in models.items()) or 'n/a'
     reach = ov.get('reach_error')
+    label = name(e)
+    if same[(label, benchmark_of(e))] > 1 and e.get('_file'):
+      label += f": {os.path.splitext(os.path.basename(e['_file']))[0]}"
     lines.append(
-        f"| {e['method']}{' (per-family models)' if e.get('per_family') else ''} | {benchmark_of(e)} | {','.join(e.get('views', []))} | "
+        f"| {label} | {benchmark_of(e)} | {','.join(e.get('views', []))} | "
         + ' | '.join(_pct(fam.get(f)) for f in FAMILY_COLS)
         + f" | [{100 * ov.get('wilson_low', 0):.1f}, {100 * ov.get('wilson_high', 1):.1f}]"
         f" | {ov.get('episodes', '?')} | {','.join(map(str, e.get('eval_seeds', [])))}"

@@ -615,6 +615,18 @@ def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
   assert 'L1: oracle_subgoal 0.3.0' in out.read_text()                  # the bar is the newest row's
 
 
+def test_report_names_rows_that_would_read_alike_by_their_file():
+  from experiments import report
+  narrow, wide = _eval_doc([_merge_outcome('rearrange', 0, 2)]), _eval_doc([_merge_outcome('rearrange', 0, 5)])
+  old = _eval_doc([_merge_outcome('rearrange', 0, 1)], benchmark_version='0.2.0')
+  for doc, f in ((narrow, 'x/narrow.json'), (wide, 'x/wide.json'), (old, 'x/old.json')):
+    doc['_file'] = f
+  labels = [l.split(' | ')[0] for l in report.success_table([narrow, wide, old], 'L1').splitlines()
+            if l.startswith('| oracle_subgoal')]
+  # The two 0.3.0 rows carry their file's stem; the 0.2.0 row, alone on its version, does not.
+  assert sorted(labels) == ['| oracle_subgoal', '| oracle_subgoal: narrow', '| oracle_subgoal: wide']
+
+
 def test_merge_evals_per_family_rows_name_each_familys_weights_and_refuse_two_for_one_family():
   from cotdiff_jax.eval import tables
   from experiments import merge_evals, report
