@@ -42,22 +42,6 @@ def imagined_meta(source_meta: dict, source_dir: str, planner: dict, settings: d
   return meta
 
 
-def shard_subgoals(generate, planner_params, arrays: dict, first_episode: int, seed: int):
-  """u8 [E, N, V, H, W, 3]: teacher-forced subgoal k of each episode of one shard (zeros past the last
-  step any episode of the shard made, which training never samples)."""
-  import numpy as np
-  from cotdiff_jax.eval import chains as chainlib
-  valid = np.asarray(arrays['action_valid']).astype(bool)
-  e, n = valid.shape
-  last = int(valid.any(0).nonzero()[0].max()) + 1 if valid.any() else 0
-  out = np.zeros((e, n) + arrays['frames'].shape[2:], np.uint8)
-  if last:
-    chain = dict(arrays, frames=arrays['frames'][:, :last + 1])
-    keys = chainlib.sampler_keys(seed, first_episode, e)
-    out[:, :last] = generate(planner_params, chain, keys, 'teacher_forced')
-  return out
-
-
 def main(argv):
   del argv
   for name, flag in (('--ckpt_dir', _CKPT), ('--data', _DATA), ('--out', _OUT)):
@@ -100,7 +84,7 @@ def main(argv):
     if i in done:
       continue
     arrays = dataset.read_shard(_DATA.value, i, src)
-    arrays[FIELD] = shard_subgoals(generate, params['planner'], arrays, i * size, _SEED.value)
+    arrays[FIELD] = chainlib.imagined_shard(generate, params['planner'], arrays, i * size, _SEED.value)
     writer.write_shard(i, arrays)
     bar.update(len(arrays['frames']))
   bar.close()

@@ -122,7 +122,7 @@ def test_policy_subgoal_mixes_true_and_imagined_by_share():
 
 
 def test_imagined_shard_stops_at_the_last_step_any_episode_made():
-  from experiments import imagine_subgoals as im
+  from cotdiff_jax.eval import chains
   chain = _chain(3, 5, 4, 5)
   chain['action_valid'][:] = False
   chain['action_valid'][0, :2] = chain['action_valid'][1, :1] = True
@@ -131,8 +131,8 @@ def test_imagined_shard_stops_at_the_last_step_any_episode_made():
   def generate(params, c, keys, mode):
     calls.append((c['frames'].shape[1], mode, len(keys)))
     return np.full((3, c['frames'].shape[1] - 1) + c['frames'].shape[2:], 9, np.uint8)
-  out = im.shard_subgoals(generate, None, chain, 32, seed=0)
+  out = chains.imagined_shard(generate, None, chain, 32, seed=0)
   assert calls == [(3, 'teacher_forced', 3)] and out.shape == (3, 5) + chain['frames'].shape[2:]
   assert (out[:, :2] == 9).all() and not out[:, 2:].any()
   chain['action_valid'][:] = False
-  assert not im.shard_subgoals(generate, None, chain, 0, seed=0).any() and len(calls) == 1
+  assert not chains.imagined_shard(generate, None, chain, 0, seed=0).any() and len(calls) == 1

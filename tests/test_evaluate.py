@@ -766,3 +766,18 @@ def test_compare_pairs_episodes_and_refuses_other_episodes(tmp_path):
   assert compare.main([str(pa), str(pb), '--labels', 'ours']) == 2
   pb.write_text(json.dumps(dict(b, level='L2')))
   assert compare.main([str(pa), str(pb)]) == 2
+
+
+def test_policy_on_subgoals_measures_start_and_end_apart():
+  from cotdiff_jax.eval import chains as pos
+  oracle = np.zeros((4, 6), np.float32)
+  action = oracle.copy()
+  action[1, 0] = 0.02          # start off by 2 cm
+  action[2, 3:5] = (0.3, 0.4)  # end off by 0.5 m
+  action[3, 2] = action[3, 5] = 1.0   # yaws are not positions
+  start, end = pos.endpoint_errors(action, oracle)
+  np.testing.assert_allclose(start, [0, 0.02, 0, 0], atol=1e-7)
+  np.testing.assert_allclose(end, [0, 0, 0.5, 0], atol=1e-7)
+  s = pos.endpoint_summary(action, oracle, tol=0.03)
+  assert s['n'] == 4 and s['both_within_tol'] == 0.75 and s['end_median'] == 0.0
+  assert pos.endpoint_summary(action, oracle, tol=0.01)['both_within_tol'] == 0.5

@@ -61,3 +61,33 @@ def pairs(generated: np.ndarray, chain: dict) -> tuple[np.ndarray, np.ndarray]:
   """(generated, true) keyframes of the steps the oracle made: u8 [M, V, H, W, 3] each."""
   valid = np.asarray(chain['frame_valid'])[:, 1:].astype(bool)
   return generated[valid], np.asarray(chain['frames'])[:, 1:][valid]
+
+
+def imagined_shard(generate, planner_params, arrays: dict, first_episode: int, seed: int) -> np.ndarray:
+  """u8 [E, N, V, H, W, 3]: the teacher-forced subgoal of every step of one dataset shard (episodes
+  first_episode.. of its dataset; sampler keys as `sampler_keys(seed, first_episode, E)`), zeros past
+  the last step any episode of the shard made, which training never samples
+  (experiments.imagine_subgoals)."""
+  valid = np.asarray(arrays['action_valid']).astype(bool)
+  e, n = valid.shape
+  last = int(valid.any(0).nonzero()[0].max()) + 1 if valid.any() else 0
+  out = np.zeros((e, n) + arrays['frames'].shape[2:], np.uint8)
+  if last:
+    chain = dict(arrays, frames=arrays['frames'][:, :last + 1])
+    out[:, :last] = generate(planner_params, chain, sampler_keys(seed, first_episode, e), 'teacher_forced')
+  return out
+
+
+def endpoint_errors(action, oracle) -> tuple[np.ndarray, np.ndarray]:
+  """(start, end) xy distances f32 [M] of primitives f32 [M, 6] to the oracle's (pick / push start,
+  place / push end; yaws ignored)."""
+  action, oracle = np.asarray(action), np.asarray(oracle)
+  return (np.linalg.norm(action[:, 0:2] - oracle[:, 0:2], axis=-1),
+          np.linalg.norm(action[:, 3:5] - oracle[:, 3:5], axis=-1))
+
+
+def endpoint_summary(action, oracle, tol: float) -> dict:
+  """Median start and end distances and the share of primitives with both within tol (m)."""
+  start, end = endpoint_errors(action, oracle)
+  return dict(start_median=float(np.median(start)), end_median=float(np.median(end)),
+              both_within_tol=float(np.mean((start <= tol) & (end <= tol))), n=int(start.size))

@@ -32,21 +32,6 @@ _TOL = flags.DEFINE_float('tol', 0.03, 'm: a start or end this close to the orac
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
 
-def endpoint_errors(action, oracle):
-  """(start, end) xy distances f32 [M] of actions f32 [M, 6] to the oracle's."""
-  import numpy as np
-  action, oracle = np.asarray(action), np.asarray(oracle)
-  return (np.linalg.norm(action[:, 0:2] - oracle[:, 0:2], axis=-1),
-          np.linalg.norm(action[:, 3:5] - oracle[:, 3:5], axis=-1))
-
-
-def summarise(action, oracle, tol: float) -> dict:
-  import numpy as np
-  start, end = endpoint_errors(action, oracle)
-  return dict(start_median=float(np.median(start)), end_median=float(np.median(end)),
-              both_within_tol=float(np.mean((start <= tol) & (end <= tol))), n=int(start.size))
-
-
 def main(argv):
   del argv
   c = _CONFIG.value
@@ -92,7 +77,7 @@ def main(argv):
     for name, pparams, _ in policies:
       for source, goal in (('planner', gen[valid]), ('true', true)):
         row = dict(task=task, policy=name, subgoal=source,
-                   **summarise(act(pparams, obs, goal), oracle, _TOL.value))
+                   **chainlib.endpoint_summary(act(pparams, obs, goal), oracle, _TOL.value))
         rows.append(row)
         print(f"[policy_on_subgoals] {task} F {name} {source:7s}: start {row['start_median']:.3f} m, end "
               f"{row['end_median']:.3f} m (medians), both within {_TOL.value} m {row['both_within_tol']:.1%}, "
