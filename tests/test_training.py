@@ -160,6 +160,10 @@ def test_imagined_subgoals_need_datasets_that_hold_them(tmp_path):
   c = tiny(tmp_path)
   c.data.dirs = (str(plain),)
   c.policy.imagined = 0.5
+  # Dirs that the run would not read (the tiny test config's synthetic source) hold no subgoals either.
+  with pytest.raises(ValueError, match='policy.imagined=0.5 .*unless data.dirs are datasets'):
+    T.validate(c)
+  c.data.source = 'dataset'
   with pytest.raises(ValueError, match=f'policy.imagined=0.5 .*without planner_subgoals \\({plain}'):
     T.validate(c)
   c.policy.head = 'abstract'

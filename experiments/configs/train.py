@@ -142,7 +142,8 @@ def validate_imagined(c, bad) -> None:
     return
   if c.policy.head != 'policy':
     bad('policy.imagined', share, "0 unless policy.head is 'policy' (the abstract baseline sees no subgoal)")
-  if c.data.source == 'ondevice' or not c.data.dirs:
+  from cotdiff_jax.train import source
+  if source.source_kind(c) != 'dataset':
     bad('policy.imagined', share, "0 unless data.dirs are datasets (planner subgoals come from "
         'experiments.imagine_subgoals)')
   from cotdiff_jax.data import IMAGINED_FIELD as FIELD

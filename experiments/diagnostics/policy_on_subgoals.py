@@ -15,8 +15,6 @@ dir) on the same subgoals, instead of --ckpt_dir's.
 """
 from __future__ import annotations
 
-import json
-
 from absl import app, flags
 
 from cotdiff_jax import eval as evallib
@@ -45,36 +43,38 @@ def main(argv):
   from cotdiff_jax.eval import chains as chainlib
   from envs import rollout
   models, params, prov = evallib.load_everything(c, ('planner', 'policy'))
+  # Each F with the models its own checkpoint builds: its head config (bins, push frame) decides how its
+  # logits decode.
   policies = []
   for d in _POLICY.value or [None]:
     if d is not None:
       c.ckpt.policy = d
-      _, p, pv = evallib.load_everything(c, ('policy',))
+      m, p, pv = evallib.load_everything(c, ('policy',))
     else:
-      p, pv = params, prov
+      m, p, pv = models, params, prov
     if pv['policy']['source'] == 'fresh':
       raise app.UsageError(f'no policy checkpoint or release in {d or c.workdir!r}')
-    policies.append((d or c.workdir, p['policy'], pv['policy']))
+    policies.append((d or c.workdir, m, p['policy'], pv['policy']))
   if prov['planner']['source'] == 'fresh':
     raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
   settings = evallib.settings_from_config(c)
   generate = chainlib.make_generator(models, settings)
-  push_travel = evallib.push_travel_for(c.decode_push_travel, models, 'cotdiff')
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
   rows = []
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
     chain = jax.device_get(rollout.make_rollout_fn(env)(
         rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
-    loop = planner_lib.make_closed_loop(env, models, 'cotdiff', settings, separation=c.decode_separation,
-                                        retry_radius=c.decode_retry, push_travel=push_travel)
-    act = jax.jit(lambda pp, obs, goal: loop._decode(models.policy_apply(pp, obs, goal), None, 'policy'))
     gen = generate(params['planner'], chain, keys, 'teacher_forced')
     valid = np.asarray(chain['action_valid']).astype(bool)
     frames = np.asarray(chain['frames'])
     obs, true = frames[:, :-1][valid], frames[:, 1:][valid]
     oracle = np.asarray(chain['actions'])[valid]
-    for name, pparams, _ in policies:
+    for name, m, pparams, _ in policies:
+      loop = planner_lib.make_closed_loop(
+          env, m, 'cotdiff', settings, separation=c.decode_separation, retry_radius=c.decode_retry,
+          push_travel=evallib.push_travel_for(c.decode_push_travel, m, 'cotdiff'))
+      act = jax.jit(lambda pp, obs, goal: loop._decode(loop.models.policy_apply(pp, obs, goal), None, 'policy'))
       for source, goal in (('planner', gen[valid]), ('true', true)):
         row = dict(task=task, policy=name, subgoal=source,
                    **chainlib.endpoint_summary(act(pparams, obs, goal), oracle, _TOL.value))
@@ -86,7 +86,7 @@ def main(argv):
     cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
                                  'device': cli.device_description(), 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'tol': _TOL.value,
-                                 'planner': prov['planner'], 'policies': {n: pv for n, _, pv in policies},
+                                 'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
                                  'rows': rows})
     print(f'wrote {_JSON.value}')
 
