@@ -61,7 +61,6 @@ def bench_rollout(family: str, batch: int, repeats: int) -> dict:
 def bench_physics_only(family: str, batch: int, repeats: int) -> dict:
   """One primitive on a batch of reset scenes, no rendering: the physics share of the cost."""
   import jax
-  import jax.numpy as jnp
 
   from envs import rollout
   from envs.tabletop import env as envlib, primitives

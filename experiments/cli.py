@@ -96,6 +96,22 @@ def run(main) -> None:
   app.run(quiet_main)
 
 
+def load_trained(c, trees):
+  """evallib.load_everything for the commands whose output means nothing without trained models (the
+  offline diagnostics, fidelity, imagined subgoals): fresh weights are refused, naming each missing tree
+  and where it was looked for."""
+  from absl import app
+
+  from cotdiff_jax import eval as evallib
+  models, params, prov = evallib.load_everything(c, trees)
+  missing = [f"{w} (in {c.ckpt[w] if c.ckpt[w] != 'auto' else c.workdir!r})" for w in trees
+             if prov[w]['source'] == 'fresh']
+  if missing:
+    raise app.UsageError(f"no checkpoint or release of {', '.join(missing)}: --ckpt_dir takes a training "
+                         'workdir or a release dir')
+  return models, params, prov
+
+
 def stage_command(stage: str):
   """The main() of a training-stage command (flags: --config, --config.x=y, --resume)."""
   config = define_config('train')

@@ -60,7 +60,6 @@ def main(argv):
   if _RESUME.value and (_SWEEP.value or not _JSON.value):
     raise app.UsageError('--resume continues a plain evaluation from <json>.partial: it needs --json and '
                          'no --sweep')
-  import jax
   from cotdiff_jax import planner as planner_lib
   needed = planner_lib.NEEDS[c.method]
   models, params, prov = evallib.load_everything(c, needed)

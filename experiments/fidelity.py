@@ -55,9 +55,7 @@ def main(argv):
   from cotdiff_jax.metrics import features as featlib, fid as fidlib
   from envs import rollout
   from envs.tabletop import config as envcfg
-  models, params, prov = evallib.load_everything(c, ('planner',))
-  if prov['planner']['source'] == 'fresh':
-    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
+  models, params, prov = cli.load_trained(c, ('planner',))
   if _INCEPTION.value:
     feature_fn, feature_name, checksum = featlib.make_inception_feature_fn(_INCEPTION.value), featlib.INCEPTION_NAME, ''
   else:

@@ -62,9 +62,7 @@ def main(argv):
   from tqdm import tqdm
   from cotdiff_jax import eval as evallib
   from cotdiff_jax.eval import chains as chainlib
-  models, params, prov = evallib.load_everything(c, ('planner',))
-  if prov['planner']['source'] == 'fresh':
-    raise app.UsageError(f'no diffusion checkpoint or release under {_CKPT.value!r} (--ckpt_dir)')
+  models, params, prov = cli.load_trained(c, ('planner',))
   env = src['env_config']
   if (env['height'], env['width']) != (models.cfg.height, models.cfg.width):
     raise app.UsageError(f"{_DATA.value} has {env['height']}x{env['width']} images, the planner "

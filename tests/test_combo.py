@@ -2,7 +2,6 @@
 import dataclasses
 import functools
 import importlib.util
-import re
 
 import jax
 import jax.numpy as jnp

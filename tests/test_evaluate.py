@@ -8,7 +8,6 @@ import pytest
 
 from cotdiff_jax import models as models_lib, planner as planner_lib
 from cotdiff_jax.eval import records, rollouts, tables
-from envs.tabletop import env as envlib
 from experiments.configs import eval as eval_configs
 
 

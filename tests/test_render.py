@@ -5,7 +5,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from envs.tabletop import assets, config, geometry, render
 from envs.tabletop.tasks.base import Scene, yaw_quat

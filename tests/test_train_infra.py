@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cotdiff_jax.train import checkpoint, guard, optim, sharding
+from cotdiff_jax.train import checkpoint, guard, optim
 from cotdiff_jax.train import logging as tlog
 from cotdiff_jax.train import state as st
 

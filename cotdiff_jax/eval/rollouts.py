@@ -20,7 +20,6 @@ import numpy as np
 
 from cotdiff_jax import planner as planner_lib
 from envs import rollout
-from envs.tabletop import env as envlib
 
 SPLIT = 'eval'
 _PLAN_SALT = 0x5EED

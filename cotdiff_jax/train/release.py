@@ -14,7 +14,6 @@ import os
 
 from collections.abc import Mapping
 
-import jax
 import ml_dtypes
 import numpy as np
 

@@ -17,10 +17,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from cotdiff_jax import data as datalib
-from envs.tabletop import assets, config as envcfg
+from envs.tabletop import assets
 
 
 class _Source:

@@ -3,7 +3,7 @@ F, one UNet pass, and S per plan step once V(x_0) and the prompt are encoded onc
 
   python -m experiments.diagnostics.plan_step_profile [float32|bfloat16]   (default: the release's dtype)
 Results: docs/benchmarks.md."""
-import time, jax, jax.numpy as jnp, numpy as np
+import time, jax, jax.numpy as jnp
 from cotdiff_jax import eval as evallib, models as models_lib
 from experiments.configs import eval as E
 c = E.get_config('gpu'); c.workdir = 'releases/gpu_h100'

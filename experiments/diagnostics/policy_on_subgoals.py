@@ -15,7 +15,7 @@ dir) on the same subgoals, instead of --ckpt_dir's.
 """
 from __future__ import annotations
 
-from absl import app, flags
+from absl import flags
 
 from cotdiff_jax import eval as evallib
 from experiments import cli
@@ -42,21 +42,17 @@ def main(argv):
   from cotdiff_jax import planner as planner_lib
   from cotdiff_jax.eval import chains as chainlib
   from envs import rollout
-  models, params, prov = evallib.load_everything(c, ('planner', 'policy'))
+  models, params, prov = cli.load_trained(c, ('planner',) if _POLICY.value else ('planner', 'policy'))
   # Each F with the models its own checkpoint builds: its head config (bins, push frame) decides how its
   # logits decode.
   policies = []
   for d in _POLICY.value or [None]:
     if d is not None:
       c.ckpt.policy = d
-      m, p, pv = evallib.load_everything(c, ('policy',))
+      m, p, pv = cli.load_trained(c, ('policy',))
     else:
       m, p, pv = models, params, prov
-    if pv['policy']['source'] == 'fresh':
-      raise app.UsageError(f'no policy checkpoint or release in {d or c.workdir!r}')
     policies.append((d or c.workdir, m, p['policy'], pv['policy']))
-  if prov['planner']['source'] == 'fresh':
-    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
   settings = evallib.settings_from_config(c)
   generate = chainlib.make_generator(models, settings)
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)

@@ -18,7 +18,6 @@ gate_recall, the share of the changed pixels inside the gate.
 from __future__ import annotations
 
 import functools
-import json
 
 from absl import app, flags
 
@@ -54,9 +53,7 @@ def main(argv):
   from cotdiff_jax.eval import chains as chainlib
   from cotdiff_jax.metrics import pixels
   from envs import rollout
-  models, params, prov = evallib.load_everything(c, ('planner',))
-  if prov['planner']['source'] == 'fresh':
-    raise app.UsageError(f'no diffusion checkpoint or release under {c.workdir!r} (--ckpt_dir)')
+  models, params, prov = cli.load_trained(c, ('planner',))
   chains = {}
   for task in c.tasks:
     run = rollout.make_rollout_fn(eval_configs.make_eval_env(c, task, c.level))
