@@ -64,8 +64,8 @@ def main(argv):
   needed = planner_lib.NEEDS[c.method]
   models, params, prov = evallib.load_everything(c, needed)
   fresh = [w for w in needed if prov[w]['source'] == 'fresh']
-  if any(w in fresh for w in needed):
-    print(f'WARNING: {c.method} uses freshly initialised {[w for w in needed if w in fresh]} weights '
+  if fresh:
+    print(f'WARNING: {c.method} uses freshly initialised {fresh} weights '
           '(no checkpoint found): the numbers measure the machinery, not a trained model.', file=sys.stderr)
   from cotdiff_jax.eval import tables
   base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),

@@ -144,6 +144,19 @@ def test_auto_push_travel_follows_the_acting_heads_push_frame():
       eval_configs.validate(c)
 
 
+def test_a_checkpoint_path_that_is_not_a_directory_is_refused(tmp_path):
+  """A mistyped ckpt.policy must stop the command before any work, naming the field, rather than end in
+  a loader traceback or (for 'auto'-like mistakes) evaluate fresh weights."""
+  c = eval_configs.get_config('tiny')
+  c.ckpt.policy = str(tmp_path)
+  eval_configs.validate(c)
+  c.ckpt.planner = ''
+  eval_configs.validate(c)
+  c.ckpt.policy = str(tmp_path / 'no_such_run' / 'policy')
+  with pytest.raises(ValueError, match=r'ckpt.policy=.*no_such_run.*existing stage checkpoint dir'):
+    eval_configs.validate(c)
+
+
 def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_path):
   from cotdiff_jax import eval as evallib
   from cotdiff_jax.eval import partial

@@ -115,6 +115,11 @@ def validate(c) -> None:
     bad('batch', c.batch, '[1, 4096]')
   if c.ckpt.which not in ('ema', 'params'):
     bad('ckpt.which', c.ckpt.which, "'ema' or 'params'")
+  for which in ('planner', 'policy', 'abstract'):
+    # A mistyped path would otherwise end in a loader traceback, or evaluate fresh weights.
+    if c.ckpt[which] not in ('auto', '') and not os.path.isdir(c.ckpt[which]):
+      bad(f'ckpt.{which}', c.ckpt[which], "an existing stage checkpoint dir (<workdir>/<stage>/ckpt) or "
+          "release dir, 'auto' or '' (none)")
   if c.compute_dtype not in COMPUTE_DTYPES:
     bad('compute_dtype', c.compute_dtype, COMPUTE_DTYPES)
   if c.planner.steps < 0:

@@ -15,7 +15,9 @@ dir) on the same subgoals, instead of --ckpt_dir's.
 """
 from __future__ import annotations
 
-from absl import flags
+import os
+
+from absl import app, flags
 
 from cotdiff_jax import eval as evallib
 from experiments import cli
@@ -37,6 +39,10 @@ def main(argv):
   c.tasks = evallib.parse_tasks(_TASK.value)
   from experiments.configs import eval as eval_configs
   eval_configs.validate(c)
+  missing = [d for d in _POLICY.value if not os.path.isdir(d)]
+  if missing:
+    raise app.UsageError(f'--policy_dir {missing} not a directory: each takes a policy checkpoint '
+                         '(<workdir>/policy/ckpt) or a release dir')
   import jax
   import numpy as np
   from cotdiff_jax import planner as planner_lib
