@@ -146,7 +146,7 @@ def test_auto_push_travel_follows_the_acting_heads_push_frame():
 
 def test_a_checkpoint_path_that_is_not_a_directory_is_refused(tmp_path):
   """A mistyped ckpt.policy must stop the command before any work, naming the field, rather than end in
-  a loader traceback or (for 'auto'-like mistakes) evaluate fresh weights."""
+  the loader's traceback; existing dirs, 'auto' and '' (none) pass."""
   c = eval_configs.get_config('tiny')
   c.ckpt.policy = str(tmp_path)
   eval_configs.validate(c)

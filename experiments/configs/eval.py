@@ -116,7 +116,7 @@ def validate(c) -> None:
   if c.ckpt.which not in ('ema', 'params'):
     bad('ckpt.which', c.ckpt.which, "'ema' or 'params'")
   for which in ('planner', 'policy', 'abstract'):
-    # A mistyped path would otherwise end in a loader traceback, or evaluate fresh weights.
+    # A mistyped path would otherwise end in the loader's FileNotFoundError traceback, after start-up.
     if c.ckpt[which] not in ('auto', '') and not os.path.isdir(c.ckpt[which]):
       bad(f'ckpt.{which}', c.ckpt[which], "an existing stage checkpoint dir (<workdir>/<stage>/ckpt) or "
           "release dir, 'auto' or '' (none)")
