@@ -12,6 +12,9 @@ from (x_k, subgoal) and once from (x_k, x_{k+1}). Per task and source it prints 
 F's start (pick, push start) and end (place, push end) xy to the oracle's, in metres, and the share
 of steps with both within --tol. --policy_dir (repeatable) scores other Fs (each a checkpoint or release
 dir) on the same subgoals, instead of --ckpt_dir's.
+--split train replays training episodes instead (`generate_data --seed S` wrote train-split episodes 0..N-1
+of seed S, so --split train --seed S scores the planner on episodes it was trained on): a planner that
+scores well there and badly on the eval split has memorised its data rather than learnt the task.
 """
 from __future__ import annotations
 
@@ -25,9 +28,10 @@ from experiments import cli
 _CONFIG = cli.define_config('eval')
 _TASK = flags.DEFINE_string('task', 'family:constraints', "task, comma list, family or 'all'")
 _EPISODES = flags.DEFINE_integer('episodes', 50, 'eval episodes per task (one batch)')
-_SEED = flags.DEFINE_integer('seed', 7, 'evaluation seed (eval split)')
+_SEED = flags.DEFINE_integer('seed', 7, 'seed stream of --split')
 _CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with the planner and F')
 _POLICY = flags.DEFINE_multi_string('policy_dir', [], 'F from here instead of --ckpt_dir (repeatable)')
+_SPLIT = flags.DEFINE_enum('split', 'eval', ['eval', 'train'], 'which split the oracle episodes come from')
 _TOL = flags.DEFINE_float('tol', 0.03, 'm: a start or end this close to the oracle\'s counts as right')
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
@@ -66,7 +70,7 @@ def main(argv):
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
     chain = jax.device_get(rollout.make_rollout_fn(env)(
-        rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
+        rollout.episode_keys(task, c.level, _SPLIT.value, _SEED.value, 0, c.episodes)))
     gen = generate(params['planner'], chain, keys, 'teacher_forced')
     valid = np.asarray(chain['action_valid']).astype(bool)
     frames = np.asarray(chain['frames'])
@@ -86,7 +90,7 @@ def main(argv):
               f"n {row['n']}", flush=True)
   if _JSON.value:
     cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(), 'eval_seed': _SEED.value,
+                                 'device': cli.device_description(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'tol': _TOL.value,
                                  'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
                                  'rows': rows})
