@@ -131,3 +131,24 @@ def test_subgoal_error_separates_changed_and_still_pixels():
   gate[:, :, 0:4, 0:3] = True                     # holds the source (4 px) and half the target (2 of 4)
   cov = pixels.gate_coverage(gate, mask)
   assert cov['gate_fraction'] == pytest.approx(12 / 64) and cov['gate_recall'] == pytest.approx(6 / 8)
+
+
+def test_patch_mask_scores_count_the_moved_object_and_what_else_is_marked():
+  from cotdiff_jax.metrics import pixels
+  truth = np.zeros((2, 1, 4, 4), bool)
+  truth[:, 0, 0, 0:2] = True                      # the moved object: two patches per step
+  wrong = np.zeros_like(truth)
+  wrong[:, 0, 3, 2:4] = True                      # the distractor's patches instead
+  half = truth.copy()
+  half[:, 0, 0, 1] = False
+  half[:, 0, 2, 2] = True                         # one right patch, one wrong, per step
+  assert pixels.patch_mask_scores(truth, truth) == pytest.approx(
+      dict(iou=1.0, recall=1.0, precision=1.0, pred_fraction=2 / 16, true_fraction=2 / 16, n=2))
+  w = pixels.patch_mask_scores(wrong, truth)
+  assert w['iou'] == 0.0 and w['recall'] == 0.0 and w['precision'] == 0.0
+  h = pixels.patch_mask_scores(half, truth)
+  assert h['iou'] == pytest.approx(2 / 6) and h['recall'] == pytest.approx(0.5) and h['precision'] == pytest.approx(0.5)
+  empty = pixels.patch_mask_scores(np.zeros_like(truth), np.zeros_like(truth))
+  assert empty['iou'] == 0.0 and np.isnan(empty['recall'])
+  with pytest.raises(ValueError, match='one shape'):
+    pixels.patch_mask_scores(truth[:1], truth)

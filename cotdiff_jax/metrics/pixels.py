@@ -33,3 +33,19 @@ def gate_coverage(gate_mask, change_mask) -> dict:
     raise ValueError(f'gate mask {g.shape} and change mask {c.shape} must have one shape')
   return dict(gate_fraction=float(g.mean()),
               gate_recall=float((g & c).sum() / c.sum()) if c.any() else float('nan'))
+
+
+def patch_mask_scores(pred, truth) -> dict:
+  """D's patch mask against the step's true patch targets, bool [M, V, h, w] each, pooled over steps:
+    iou        |pred & truth| / |pred | truth| (0 when both are empty everywhere);
+    recall     the share of truly changed patches D marks (does S find the object the step moves?);
+    precision  the share of D's patches that truly change;
+    pred_fraction / true_fraction  the share of patches each marks."""
+  p, t = np.asarray(pred, bool), np.asarray(truth, bool)
+  if p.shape != t.shape:
+    raise ValueError(f'pred {p.shape} and truth {t.shape} must have one shape')
+  inter, union = int((p & t).sum()), int((p | t).sum())
+  ratio = lambda a, b: a / b if b else float('nan')
+  return dict(iou=ratio(inter, union) if union else 0.0, recall=ratio(inter, int(t.sum())),
+              precision=ratio(inter, int(p.sum())), pred_fraction=float(p.mean()),
+              true_fraction=float(t.mean()), n=int(p.shape[0]))

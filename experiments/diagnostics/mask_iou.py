@@ -1,0 +1,71 @@
+"""Does S know which object the step moves? The mask predictor D (reading S's z_align = S(x_0, x_k, P))
+against the step's true change, at patch level, over oracle episodes: one row per task with D's patch
+IoU, recall (the share of truly changed patches D marks) and precision.
+
+  python -m experiments.diagnostics.mask_iou --ckpt_dir releases/cpu_tiny_reasoning \
+      --task family:reasoning --episodes 50 --seed 7 [--split train] [--json FILE]
+
+--ckpt_dir is a planner checkpoint or release (S and D live in the planner's tree). With --split train
+--seed S the episodes are those `generate_data --seed S` wrote, so a planner's S can be scored on the
+data it was trained on and on the eval split side by side.
+"""
+from __future__ import annotations
+
+from absl import flags
+
+from cotdiff_jax import eval as evallib
+from experiments import cli
+
+_CONFIG = cli.define_config('eval')
+_TASK = flags.DEFINE_string('task', 'family:reasoning', "task, comma list, family or 'all'")
+_EPISODES = flags.DEFINE_integer('episodes', 50, 'oracle episodes per task (one batch)')
+_SEED = flags.DEFINE_integer('seed', 7, 'seed stream of --split')
+_SPLIT = flags.DEFINE_enum('split', 'eval', ['eval', 'train'], 'which split the oracle episodes come from')
+_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with a diffusion stage')
+_JSON = flags.DEFINE_string('json', None, 'write the rows here')
+
+
+def main(argv):
+  del argv
+  c = _CONFIG.value
+  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
+  c.tasks = evallib.parse_tasks(_TASK.value)
+  from experiments.configs import eval as eval_configs
+  eval_configs.validate(c)
+  import jax
+  import numpy as np
+  from cotdiff_jax import models as models_lib
+  from cotdiff_jax.metrics import pixels
+  from cotdiff_jax.nn import vision
+  from envs import rollout
+  models, params, prov = cli.load_trained(c, ('planner',))
+  pp = params['planner']
+  patch = models.cfg.vision.patch
+  predict = jax.jit(lambda p, x0, xi, pr: models.mask_logits(p, models.align_apply(p, x0, xi, pr)) > 0)
+  targets = jax.jit(lambda m: vision.patch_change_target(m, patch) > 0.5)
+  rows = []
+  for task in c.tasks:
+    env = eval_configs.make_eval_env(c, task, c.level)
+    chain = jax.device_get(rollout.make_rollout_fn(env)(
+        rollout.episode_keys(task, c.level, _SPLIT.value, _SEED.value, 0, c.episodes)))
+    prompt = models_lib.Prompt.from_batch(chain)
+    frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
+    pred, truth = [], []
+    for k in range(valid.shape[1]):
+      if valid[:, k].any():
+        pred.append(np.asarray(predict(pp, frames[:, 0], frames[:, k], prompt))[valid[:, k]])
+        truth.append(np.asarray(targets(chain['change_mask'][:, k]))[valid[:, k]])
+    row = dict(task=task, **pixels.patch_mask_scores(np.concatenate(pred), np.concatenate(truth)))
+    rows.append(row)
+    print(f"[mask_iou] {task}: IoU {row['iou']:.3f}, recall {row['recall']:.3f}, precision "
+          f"{row['precision']:.3f}, patches marked {row['pred_fraction']:.3f} (true {row['true_fraction']:.3f}), "
+          f"steps {row['n']}", flush=True)
+  if _JSON.value:
+    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
+                                 'device': cli.device_description(), 'split': _SPLIT.value, 'seed': _SEED.value,
+                                 'episodes_per_task': c.episodes, 'planner': prov['planner'], 'rows': rows})
+    print(f'wrote {_JSON.value}')
+
+
+if __name__ == '__main__':
+  cli.run(main)
