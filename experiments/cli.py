@@ -96,6 +96,25 @@ def run(main) -> None:
   app.run(quiet_main)
 
 
+def diagnostic_config(c, task: str, episodes: int, ckpt_dir):
+  """The eval config of an offline diagnostic (experiments/diagnostics): one batch of `episodes` oracle
+  episodes per task of the --task spec, checkpoints from ckpt_dir; validated before any work."""
+  from cotdiff_jax import eval as evallib
+  from experiments.configs import eval as eval_configs
+  apply_plain_flags(c, {'episodes': episodes, 'batch': episodes, 'workdir': ckpt_dir})
+  c.tasks = evallib.parse_tasks(task)
+  eval_configs.validate(c)
+  return c
+
+
+def oracle_chains(c, env, task: str, split: str, seed: int) -> dict:
+  """Host copies of c.episodes oracle rollouts (episodes 0.. of `split`, seed stream `seed`) in env."""
+  import jax
+  from envs import rollout
+  keys = rollout.episode_keys(task, c.level, split, seed, 0, c.episodes)
+  return jax.device_get(rollout.make_rollout_fn(env)(keys))
+
+
 def load_trained(c, trees):
   """evallib.load_everything for the commands whose output means nothing without trained models (the
   offline diagnostics, fidelity, imagined subgoals): fresh weights are refused, naming each missing tree

@@ -46,6 +46,6 @@ def patch_mask_scores(pred, truth) -> dict:
     raise ValueError(f'pred {p.shape} and truth {t.shape} must have one shape')
   inter, union = int((p & t).sum()), int((p | t).sum())
   ratio = lambda a, b: a / b if b else float('nan')
-  return dict(iou=ratio(inter, union) if union else 0.0, recall=ratio(inter, int(t.sum())),
+  return dict(iou=inter / union if union else 0.0, recall=ratio(inter, int(t.sum())),
               precision=ratio(inter, int(p.sum())), pred_fraction=float(p.mean()),
               true_fraction=float(t.mean()), n=int(p.shape[0]))

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from absl import flags
 
-from cotdiff_jax import eval as evallib
 from experiments import cli
 
 _CONFIG = cli.define_config('eval')
@@ -27,17 +26,13 @@ _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
 def main(argv):
   del argv
-  c = _CONFIG.value
-  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
-  c.tasks = evallib.parse_tasks(_TASK.value)
+  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
   from experiments.configs import eval as eval_configs
-  eval_configs.validate(c)
   import jax
   import numpy as np
   from cotdiff_jax import models as models_lib
   from cotdiff_jax.metrics import pixels
   from cotdiff_jax.nn import vision
-  from envs import rollout
   models, params, prov = cli.load_trained(c, ('planner',))
   pp = params['planner']
   patch = models.cfg.vision.patch
@@ -45,9 +40,7 @@ def main(argv):
   targets = jax.jit(lambda m: vision.patch_change_target(m, patch) > 0.5)
   rows = []
   for task in c.tasks:
-    env = eval_configs.make_eval_env(c, task, c.level)
-    chain = jax.device_get(rollout.make_rollout_fn(env)(
-        rollout.episode_keys(task, c.level, _SPLIT.value, _SEED.value, 0, c.episodes)))
+    chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, task, c.level), task, _SPLIT.value, _SEED.value)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
     pred, truth = [], []

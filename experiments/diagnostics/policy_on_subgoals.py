@@ -38,11 +38,8 @@ _JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
 def main(argv):
   del argv
-  c = _CONFIG.value
-  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
-  c.tasks = evallib.parse_tasks(_TASK.value)
+  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
   from experiments.configs import eval as eval_configs
-  eval_configs.validate(c)
   missing = [d for d in _POLICY.value if not os.path.isdir(d)]
   if missing:
     raise app.UsageError(f'--policy_dir {missing} not a directory: each takes a policy checkpoint '
@@ -51,7 +48,6 @@ def main(argv):
   import numpy as np
   from cotdiff_jax import planner as planner_lib
   from cotdiff_jax.eval import chains as chainlib
-  from envs import rollout
   models, params, prov = cli.load_trained(c, ('planner',) if _POLICY.value else ('planner', 'policy'))
   # Each F with the models its own checkpoint builds: its head config (bins, push frame) decides how its
   # logits decode.
@@ -69,8 +65,7 @@ def main(argv):
   rows = []
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
-    chain = jax.device_get(rollout.make_rollout_fn(env)(
-        rollout.episode_keys(task, c.level, _SPLIT.value, _SEED.value, 0, c.episodes)))
+    chain = cli.oracle_chains(c, env, task, _SPLIT.value, _SEED.value)
     gen = generate(params['planner'], chain, keys, 'teacher_forced')
     valid = np.asarray(chain['action_valid']).astype(bool)
     frames = np.asarray(chain['frames'])

@@ -42,22 +42,17 @@ def parse_setting(text: str) -> tuple[int, tuple | None, float | None]:
 
 def main(argv):
   del argv
-  c = _CONFIG.value
-  cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _EPISODES.value, 'workdir': _CKPT.value})
-  c.tasks = evallib.parse_tasks(_TASK.value)
+  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
   from experiments.configs import eval as eval_configs
-  eval_configs.validate(c)
   settings_list = [parse_setting(s) for s in _SETTINGS.value]
   import jax
   import numpy as np
   from cotdiff_jax.eval import chains as chainlib
   from cotdiff_jax.metrics import pixels
-  from envs import rollout
   models, params, prov = cli.load_trained(c, ('planner',))
   chains = {}
   for task in c.tasks:
-    run = rollout.make_rollout_fn(eval_configs.make_eval_env(c, task, c.level))
-    chains[task] = jax.device_get(run(rollout.episode_keys(task, c.level, 'eval', _SEED.value, 0, c.episodes)))
+    chains[task] = cli.oracle_chains(c, eval_configs.make_eval_env(c, task, c.level), task, 'eval', _SEED.value)
   keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
   from cotdiff_jax import models as models_lib, planner as planner_lib
 
