@@ -66,6 +66,30 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(trees):
     assert losses[-1] < losses[0], (stage, losses)
 
 
+def test_stage2_mask_term_is_stage1s_whole_loss(monkeypatch):
+  """With S fine-tuned, stage 2 adds mask_weight x stage 1's loss (BCE and dice, stage 1's weights) on
+  the same z_align. Stand-in models: only the plumbing is under test, and a real planner costs a
+  minute of CPU here."""
+  from types import SimpleNamespace as NS
+  rng = np.random.default_rng(0)
+  params = {'z': jnp.asarray(rng.normal(size=(2, 2, 2, 4)), jnp.float32)}
+  batch = {'x0': None, 'xi': jnp.zeros((2, 1)), 'xnext': None,
+           'change_mask': jnp.asarray(rng.random((2, 2, 4, 8)) < 0.3)}
+  models = NS(cfg=NS(vision=NS(patch=2)), schedule=NS(num_steps=10),
+              condition=lambda p, x0, xi, prompt: NS(z_align=p['z']),
+              align_apply=lambda p, x0, xi, prompt: p['z'], mask_logits=lambda p, z: 3.0 * z)
+  monkeypatch.setattr(stages, 'Prompt', NS(from_batch=lambda b: None))
+  monkeypatch.setattr(stages.losses, 'eq2_term', lambda *a: jnp.float32(0.25))
+  c = tiny()
+  c.diffusion.update(freeze_align=False, mask_weight=0.5)
+  c.align.update(bce_weight=0.3, dice_weight=2.0)
+  T.validate(c)
+  loss, aux = stages.make_loss('diffusion', models, c)(params, batch, jax.random.key(0))
+  align, m = stages.make_loss('align', models, c)(params, batch, None)
+  assert float(m['mask_dice']) > 0 and float(aux['mask_dice']) == float(m['mask_dice'])
+  np.testing.assert_allclose(float(loss), 0.25 + 0.25 + 0.5 * float(align), rtol=1e-6)
+
+
 @pytest.mark.parametrize('grid', [(), (2, 4)])
 def test_stage1_trains_only_s_and_d(grid):
   c = tiny()

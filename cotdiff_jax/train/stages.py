@@ -77,19 +77,24 @@ def dice_loss(logits, target, eps: float = 1.0):
   return 1.0 - (2.0 * inter + eps) / (p.sum(-1) + t.sum(-1) + eps)
 
 
-def make_align_loss(models, bce_weight: float = 1.0, dice_weight: float = 1.0):
+def mask_term(models, params, z_align, change_mask, bce_weight: float, dice_weight: float):
+  """Stage 1's loss on D's patch logits: BCE + dice against the pooled change mask. Stage 2 reuses it
+  when S is fine-tuned, so that S keeps what stage 1 taught it (BCE alone on masks this sparse makes D
+  mark almost nothing: docs/training.md, session 29)."""
   patch = models.cfg.vision.patch
+  logits = models.mask_logits(params, z_align).astype(jnp.float32)
+  chex.assert_rank(logits, 4)
+  bce, m = losses.mask_loss(logits, change_mask, patch)
+  dice = dice_loss(logits, vision.patch_change_target(change_mask, patch)).mean()
+  loss = bce_weight * bce + dice_weight * dice
+  return loss, {'mask_bce': bce, 'mask_dice': dice, 'mask_iou': m['mask_iou']}
 
+
+def make_align_loss(models, bce_weight: float = 1.0, dice_weight: float = 1.0):
   def loss_fn(params, batch, rng):
     del rng
-    prompt = Prompt.from_batch(batch)
-    z = models.align_apply(params, batch['x0'], batch['xi'], prompt)
-    logits = models.mask_logits(params, z).astype(jnp.float32)
-    chex.assert_rank(logits, 4)
-    bce, m = losses.mask_loss(logits, batch['change_mask'], patch)
-    dice = dice_loss(logits, vision.patch_change_target(batch['change_mask'], patch)).mean()
-    loss = bce_weight * bce + dice_weight * dice
-    return loss, {'mask_bce': bce, 'mask_dice': dice, 'mask_iou': m['mask_iou']}
+    z = models.align_apply(params, batch['x0'], batch['xi'], Prompt.from_batch(batch))
+    return mask_term(models, params, z, batch['change_mask'], bce_weight, dice_weight)
   return loss_fn
 
 
@@ -105,16 +110,17 @@ def step_prompt(batch: dict, subprompt: bool) -> Prompt:
 
 
 def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mask_weight: float = 0.0,
-                        subprompt: bool = False, change_weight: float = 0.0):
+                        subprompt: bool = False, change_weight: float = 0.0,
+                        mask_bce_weight: float = 1.0, mask_dice_weight: float = 1.0):
   """Eq. 2: forward E(noisy x_{i+1} | x_i, z_align^i, P, dir 0) and backward
   E(noisy x_i | x_{i+1}, z_align^i, P, dir 1), one z_align^i = S(x_0, x_i, P) for both. subprompt: P is
   the step's sub-prompt (the SuSIE-with-sub-prompts baseline). change_weight: pixels of the step's change
   mask weigh 1 + change_weight in both terms (they are a few percent of the image, and where the moved
-  object lands is all that E has to learn)."""
+  object lands is all that E has to learn). mask_weight > 0 adds stage 1's mask term (mask_term, with
+  stage 1's BCE and dice weights) on the same z_align."""
   if not (forward or backward):
     raise ValueError('diffusion loss needs the forward or the backward term')
   sched = models.schedule
-  patch = models.cfg.vision.patch
 
   def loss_fn(params, batch, rng):
     k_t, k_f, k_b = jax.random.split(rng, 3)
@@ -130,10 +136,10 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
       aux['loss_backward'] = losses.eq2_term(models, params, cond, batch['xi'], batch['xnext'], 1, t, k_b, w)
       loss = loss + aux['loss_backward']
     if mask_weight > 0:
-      mb, m = losses.mask_loss(models.mask_logits(params, cond.z_align).astype(jnp.float32),
-                               batch['change_mask'], patch)
-      aux.update(mask_bce=mb, mask_iou=m['mask_iou'])
-      loss = loss + mask_weight * mb
+      ml, m = mask_term(models, params, cond.z_align, batch['change_mask'], mask_bce_weight,
+                        mask_dice_weight)
+      aux.update(m)
+      loss = loss + mask_weight * ml
     return loss, aux
   return loss_fn
 
@@ -180,7 +186,8 @@ def make_loss(stage: str, models, c):
   if stage == 'diffusion':
     return make_diffusion_loss(models, c.diffusion.forward, c.diffusion.backward, c.diffusion.mask_weight,
                                subprompt=c.diffusion.variant == 'susie_subprompt',
-                               change_weight=float(c.diffusion.get('change_weight', 0.0)))
+                               change_weight=float(c.diffusion.get('change_weight', 0.0)),
+                               mask_bce_weight=c.align.bce_weight, mask_dice_weight=c.align.dice_weight)
   if stage == 'policy':
     return make_policy_loss(models, c.policy.head, float(c.policy.get('imagined', 0.0)))
   raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")

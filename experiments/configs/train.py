@@ -73,7 +73,7 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
       frame_concat=True,
       residual=True,                # E denoises x_next - x_cond (diffusion/targets.py); needs frame_concat
       cond_dropout=ml_collections.ConfigDict(dict(frame=0.0, align=0.05, prompt=0.05, all=0.1)),
-      mask_weight=0.0,              # keep the stage-1 mask loss while S is fine-tuned
+      mask_weight=0.0,              # weight of stage 1's mask loss (align's BCE + dice) while S is fine-tuned
       change_weight=0.0,            # changed pixels weigh 1 + this in Eq. 2's terms (0 = plain mean)
       ema_decay=0.99,
       grid_every=100,               # PNG grid of generated chains vs ground truth (0 = off)
