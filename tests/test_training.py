@@ -152,6 +152,31 @@ def test_stage2_refuses_incompatible_stage1_checkpoint(tmp_path):
     loop.init_stage_params(c, 'diffusion', models, T.resolve(c), meta)
 
 
+def test_a_named_stage1_checkpoint_replaces_the_released_s_under_init_from(tmp_path, monkeypatch):
+  """init_from continues E; diffusion.stage1_ckpt, when it names a path, puts a new S (and D) under it.
+  Filled trees of the planner's shapes stand in for an init and a release (a real init compiles)."""
+  c = tiny(tmp_path)
+  models = models_lib.make_models(T.resolve(c))
+  shapes = jax.eval_shape(lambda: models.init(jax.random.key(0), trees=('planner',)))['planner']
+  fill = lambda v: jax.tree.map(lambda s: jnp.full(s.shape, v, s.dtype), shapes)
+  _fake_ckpt(tmp_path / 's1', 'align', c, fill(1.0))
+  monkeypatch.setattr(stages, 'init_params', lambda *a: fill(0.0))
+  monkeypatch.setattr(loop, 'load_init_from', lambda c, p, meta: (fill(2.0), {'steps_before': 7}))
+  c.init_from = str(tmp_path / 'release')
+  meta = loop.stage_meta(c, 'diffusion', T.resolve(c), 4)
+  values = lambda tree: {float(v) for x in jax.tree.leaves(tree) for v in np.unique(np.asarray(x))}
+  params, _, notes = loop.init_stage_params(c, 'diffusion', models, T.resolve(c), meta)
+  assert values(params) == {2.0} and 'stage1_ckpt' not in notes   # '' (tiny's): the release's S
+  c.diffusion.stage1_ckpt = str(tmp_path / 's1')
+  params, mask, notes = loop.init_stage_params(c, 'diffusion', models, T.resolve(c), meta)
+  for part in stages.ALIGN_PARTS:
+    if part in params:
+      assert values(params[part]) == {1.0}, part
+      assert not any(jax.tree.leaves(mask[part])), part   # freeze_align (the default) still holds
+  assert values(params['unet']) == {2.0} and all(jax.tree.leaves(mask['unet']))
+  assert notes['stage1_over_init_from'] and notes['stage1_step'] == 1 and notes['steps_before'] == 7
+
+
 @pytest.mark.parametrize('field, value, match', [
     ('steps', 0, 'steps=0'),
     ('per_device_batch', 0, 'per_device_batch'),

@@ -148,10 +148,16 @@ def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
   params = stages.init_params(models, jax.random.key(c.seed), stage, c.policy.head)
   notes = {}
   freeze = False
+  cotdiff_stage2 = stage == 'diffusion' and c.diffusion.variant == 'cotdiff'
   if c.get('init_from'):
     params, notes = load_init_from(c, params, meta)
-    freeze = stage == 'diffusion' and c.diffusion.variant == 'cotdiff' and bool(c.diffusion.freeze_align)
+    freeze = cotdiff_stage2 and bool(c.diffusion.freeze_align)
     print(f'[{stage}] init_from {c.init_from}: {notes["steps_before"]} steps before this run', flush=True)
+    # A stage-1 checkpoint named explicitly replaces the released S: E continues, S is the new one
+    # ('auto' does not, so that a workdir's own stage 1 never silently overrides init_from).
+    if cotdiff_stage2 and c.diffusion.stage1_ckpt not in ('', 'auto'):
+      params, s1_notes = load_stage1(resolve_stage1_dir(c), params, meta)
+      notes.update(s1_notes, stage1_over_init_from=True)
   elif stage == 'diffusion' and c.diffusion.variant != 'cotdiff':
     print(f'[diffusion] variant {c.diffusion.variant}: no alignment module (z_align always dropped), '
           'no stage-1 checkpoint', flush=True)
@@ -161,13 +167,19 @@ def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
       print('[diffusion] no stage-1 checkpoint (run experiments.pretrain_align first, or set '
             '--config.diffusion.stage1_ckpt); S starts from random init and is trained', flush=True)
     else:
-      s1_params, s1_meta = checkpoint.load_params(s1, which='ema')
-      want = dict(meta, stage='align')
-      checkpoint.check_compatible(s1_meta, want, STAGE1_FIELDS)
-      params = stages.load_align(params, s1_params)
+      params, notes = load_stage1(s1, params, meta)
       freeze = bool(c.diffusion.freeze_align)
-      notes = dict(stage1_ckpt=os.path.abspath(s1), stage1_step=s1_meta.get('step'))
   return params, stages.trainable_mask(stage, params, freeze), notes
+
+
+def load_stage1(s1: str, params, meta: dict):
+  """(params, notes): S and D of params replaced by the EMA weights of the stage-1 checkpoint s1, after
+  checking that it was trained with this run's env and S config."""
+  s1_params, s1_meta = checkpoint.load_params(s1, which='ema')
+  checkpoint.check_compatible(s1_meta, dict(meta, stage='align'), STAGE1_FIELDS)
+  print(f'[diffusion] S from stage-1 checkpoint {s1} (step {s1_meta.get("step")})', flush=True)
+  return stages.load_align(params, s1_params), dict(stage1_ckpt=os.path.abspath(s1),
+                                                    stage1_step=s1_meta.get('step'))
 
 
 def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int | None = None,
@@ -203,7 +215,7 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
     for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before',
-              'examples_before', 'init_from_benchmark_version', 'init_from_grown'):
+              'examples_before', 'init_from_benchmark_version', 'init_from_grown', 'stage1_over_init_from'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:
