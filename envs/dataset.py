@@ -17,7 +17,7 @@ import tempfile
 
 import numpy as np
 
-from envs.tabletop import config as envcfg
+from envs.tabletop import config as envcfg, version
 
 FORMAT = 'cotdiff_jax.keyframes'
 FORMAT_VERSION = 1
@@ -69,7 +69,7 @@ def make_meta(cfg, split: str, seed: int, episodes: int, shard_size: int) -> dic
       'format': FORMAT, 'format_version': FORMAT_VERSION, 'benchmark_version': cfg.version,
       'task': cfg.task, 'level': cfg.level, 'split': split, 'seed': seed, 'episodes': episodes,
       'shard_size': shard_size, 'env_config': envcfg.env_config_dict(cfg),
-      'env_hash': envcfg.env_config_hash(cfg), 'fields': None,
+      'env_hash': envcfg.env_config_hash(cfg), 'software': version.software_versions(), 'fields': None,
   }
 
 

@@ -80,7 +80,8 @@ def main(argv):
   peak = peak_flops(n)
   print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s', flush=True)
   rows = []
-  out = dict(device=cli.device_description(), preset=c.preset, peak_flops=peak, peak_matmul=n,
+  out = dict(device=cli.device_description(),
+             software=cli.software_versions(), preset=c.preset, peak_flops=peak, peak_matmul=n,
              commit=cli.git_commit(), command=cli.command_line(), stages=rows)
   for stage in _STAGES.value:
     r = bench_stage(c, stage, _STEPS.value)

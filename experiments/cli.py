@@ -73,6 +73,12 @@ def device_description() -> str:
   return f'{len(d)} x {"/".join(kinds)} ({jax.default_backend()})'
 
 
+def software_versions() -> dict:
+  """Python and the package versions a result depends on (envs.tabletop.version.SOFTWARE)."""
+  from envs.tabletop import version
+  return version.software_versions()
+
+
 def write_json(path: str, obj) -> None:
   """Through a temporary file and a rename: a run killed mid-write (a device call's timeout) leaves the
   previous file whole."""

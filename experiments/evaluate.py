@@ -69,6 +69,7 @@ def main(argv):
           '(no checkpoint found): the numbers measure the machinery, not a trained model.', file=sys.stderr)
   from cotdiff_jax.eval import tables
   base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
+          'software': cli.software_versions(),
           'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval',
           'benchmark_version': c.env.version, 'tasks': list(c.tasks),
           'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,

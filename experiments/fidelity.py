@@ -89,6 +89,7 @@ def main(argv):
           f"{r['n_generated']} / {r['n_reference']} |")
   if _JSON.value:
     out = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
+           'software': cli.software_versions(),
            'method': _METHOD.value, 'level': c.level, 'split': 'eval', 'eval_seed': _SEED.value,
            'tasks': list(c.tasks), 'episodes_per_task': c.episodes, 'features': feature_name,
            'features_sha256': checksum, 'planner': evallib.settings_dict(settings.resolve(models.cfg)),

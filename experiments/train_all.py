@@ -65,6 +65,7 @@ def write_oracle_stats(c, source) -> None:
   os.makedirs(c.workdir, exist_ok=True)
   cli.write_json(path, {'split': 'train', 'level': c.data.level, 'seed': c.data.seed,
                         'episodes_per_refresh': c.data.episodes_per_refresh, 'device': cli.device_description(),
+                        'software': cli.software_versions(),
                         'commit': cli.git_commit(), 'per_task': merged, 'per_refresh': per_refresh})
   for t in tasks:
     m = merged[t]

@@ -45,6 +45,12 @@ def test_resume_skips_done_shards_and_refuses_other_requests(tmp_path):
   other.height = 32
   with pytest.raises(dataset.DatasetError, match='env_hash'):
     _writer(tmp_path, cfg=other)
+  # Other package versions give other physics: no shards of two versions in one dataset.
+  assert w.meta['software']['mujoco'] and w.meta['software']['jax']
+  elsewhere = dict(dataset.make_meta(cfg, 'train', 0, 5, 2))
+  elsewhere['software'] = dict(elsewhere['software'], mujoco='0.0.1')
+  with pytest.raises(dataset.DatasetError, match="software.*'0.0.1'"):
+    dataset.Writer(str(tmp_path), elsewhere)
 
 
 def test_reader_refuses_env_config_mismatch_naming_field(tmp_path):

@@ -20,6 +20,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from envs.tabletop.version import software_versions
+
 STATE, META = 'state', 'meta'
 
 
@@ -66,7 +68,7 @@ def make_meta(stage: str, model_config: Any, env_config: Any = None, command: st
   meta = dict(stage=stage, model_config=_jsonable(model_config), env_config=env,
               env_config_hash=env_hash_of_dict(env) if env is not None else None,
               command=command if command is not None else ' '.join([sys.executable] + sys.argv),
-              git_commit=git_commit())
+              git_commit=git_commit(), software=software_versions())
   meta.update(_jsonable(extra))
   return meta
 

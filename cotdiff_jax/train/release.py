@@ -59,7 +59,8 @@ MANIFEST_FROM_META = {
     'env_hash': 'env_config_hash', 'command': 'command', 'steps': 'step', 'commit': 'git_commit',
     'policy_head': 'policy_head', 'global_batch': 'global_batch', 'tasks': 'tasks', 'saved_at': 'saved_at',
     'devices': 'devices', 'steps_before': 'steps_before', 'examples_before': 'examples_before',
-    'init_from': 'init_from',
+    'init_from': 'init_from', 'software': 'software', 'stage1_ckpt': 'stage1_ckpt',
+    'stage1_over_init_from': 'stage1_over_init_from',
     'init_from_benchmark_version': 'init_from_benchmark_version', 'init_from_grown': 'init_from_grown'}
 
 

@@ -22,3 +22,40 @@ def since(version: str, first: str) -> bool:
 # env of releases/gpu_h100, docs/results.md; the tiny-preset env of releases/cpu_tiny, session 2 of
 # docs/results_cpu_tiny.md). Used by experiments.report to label old rows.
 ENV_HASH_VERSIONS = {'454b005c9b3b44e3': '0.2.0', '0d70c166e3d63134': '0.1.0'}
+
+
+# The packages whose numerics define an episode or a trained model, and the CPU: XLA compiles for the
+# host's instruction set, so float results (and through them a physics rollout or a sampled subgoal) are
+# bit-exact only on the same CPU kind under the same versions. Session 30 (AMD EPYC, AVX2) saw one of 100
+# tiny rearrange episodes end otherwise than in session 29 on an unrecorded CPU, with mujoco / MJX 4.2.0
+# and 4.0.1 / 3.17.0 alike. Recorded beside every dataset, checkpoint and result.
+SOFTWARE = ('jax', 'jaxlib', 'mujoco', 'mujoco-mjx', 'flax', 'optax', 'numpy')
+_ISA = ('avx', 'avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_bf16', 'asimd', 'sve')
+
+
+def cpu_description() -> str:
+  """'<model name> (<vector extensions>)' from /proc/cpuinfo, or platform.processor() elsewhere."""
+  import platform
+  try:
+    with open('/proc/cpuinfo') as f:
+      info = f.read()
+  except OSError:
+    return platform.processor() or platform.machine()
+  model = next((l.split(':', 1)[1].strip() for l in info.splitlines()
+                if l.lower().startswith(('model name', 'cpu model'))), platform.machine())
+  flags = next((set(l.split(':', 1)[1].split()) for l in info.splitlines()
+                if l.lower().startswith(('flags', 'features'))), set())
+  return f'{model} ({", ".join(x for x in _ISA if x in flags) or "no vector extensions listed"})'
+
+
+def software_versions() -> dict:
+  """{'python': 'X.Y.Z', 'cpu': cpu_description(), package: version or None (not installed)}."""
+  import platform
+  from importlib import metadata
+  out = {'python': platform.python_version(), 'cpu': cpu_description()}
+  for name in SOFTWARE:
+    try:
+      out[name] = metadata.version(name)
+    except metadata.PackageNotFoundError:
+      out[name] = None
+  return out

@@ -85,7 +85,8 @@ def main(argv):
               f"n {row['n']}", flush=True)
   if _JSON.value:
     cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
+                                 'device': cli.device_description(),
+                                 'software': cli.software_versions(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'tol': _TOL.value,
                                  'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
                                  'rows': rows})

@@ -93,7 +93,8 @@ def main(argv):
             f"{row['changed_fraction']:.1%} changed, n {row['n']}{gated}", flush=True)
   if _JSON.value:
     cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(), 'eval_seed': _SEED.value,
+                                 'device': cli.device_description(),
+                                 'software': cli.software_versions(), 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'model': prov['planner'], 'rows': rows})
     print(f'wrote {_JSON.value}')
 
