@@ -115,10 +115,8 @@ def main(argv):
   import jax
   backend = jax.default_backend()
   batches = [int(b) for b in (_BATCH.value or ('16' if backend == 'cpu' else '256,1024,4096')).split(',')]
-  rows = {'device': cli.device_description(),
-          'software': cli.software_versions(), 'commit': cli.git_commit(),
-          'date': time.strftime('%Y-%m-%d'), 'cpu_count': os.cpu_count(), 'results': []}
-  print(f'device: {rows["device"]}, commit {rows["commit"]}')
+  rows = {**cli.provenance(), 'date': time.strftime('%Y-%m-%d'), 'cpu_count': os.cpu_count(), 'results': []}
+  print(f'device: {rows["device"]}, commit {rows["git_commit"]}')
   for family in _FAMILIES.value.split(','):
     for b in batches:
       r = bench_rollout(family, b, _REPEATS.value)

@@ -80,9 +80,7 @@ def main(argv):
   peak = peak_flops(n)
   print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s', flush=True)
   rows = []
-  out = dict(device=cli.device_description(),
-             software=cli.software_versions(), preset=c.preset, peak_flops=peak, peak_matmul=n,
-             commit=cli.git_commit(), command=cli.command_line(), stages=rows)
+  out = dict(cli.provenance(), preset=c.preset, peak_flops=peak, peak_matmul=n, stages=rows)
   for stage in _STAGES.value:
     r = bench_stage(c, stage, _STEPS.value)
     r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0

@@ -68,9 +68,7 @@ def main(argv):
     print(f'WARNING: {c.method} uses freshly initialised {fresh} weights '
           '(no checkpoint found): the numbers measure the machinery, not a trained model.', file=sys.stderr)
   from cotdiff_jax.eval import tables
-  base = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
-          'software': cli.software_versions(),
-          'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval',
+  base = {**cli.provenance(), 'preset': c.preset, 'method': c.method, 'level': c.level, 'split': 'eval',
           'benchmark_version': c.env.version, 'tasks': list(c.tasks),
           'eval_seeds': list(c.seeds), 'episodes_per_task_seed': c.episodes, 'batch': c.batch,
           'views': list(models.cfg.views), 'compute_dtype': models.cfg.dtype,

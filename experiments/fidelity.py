@@ -88,9 +88,7 @@ def main(argv):
     print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_generated'], r['n_reference'])} | "
           f"{r['n_generated']} / {r['n_reference']} |")
   if _JSON.value:
-    out = {'command': cli.command_line(), 'git_commit': cli.git_commit(), 'device': cli.device_description(),
-           'software': cli.software_versions(),
-           'method': _METHOD.value, 'level': c.level, 'split': 'eval', 'eval_seed': _SEED.value,
+    out = {**cli.provenance(), 'method': _METHOD.value, 'level': c.level, 'split': 'eval', 'eval_seed': _SEED.value,
            'tasks': list(c.tasks), 'episodes_per_task': c.episodes, 'features': feature_name,
            'features_sha256': checksum, 'planner': evallib.settings_dict(settings.resolve(models.cfg)),
            'model': prov['planner'], 'rows': rows}

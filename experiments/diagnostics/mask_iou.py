@@ -54,9 +54,7 @@ def main(argv):
           f"{row['precision']:.3f}, patches marked {row['pred_fraction']:.3f} (true {row['true_fraction']:.3f}), "
           f"steps {row['n']}", flush=True)
   if _JSON.value:
-    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(),
-                                 'software': cli.software_versions(), 'split': _SPLIT.value, 'seed': _SEED.value,
+    cli.write_json(_JSON.value, {**cli.provenance(), 'split': _SPLIT.value, 'seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'planner': prov['planner'], 'rows': rows})
     print(f'wrote {_JSON.value}')
 

@@ -84,9 +84,7 @@ def main(argv):
               f"{row['end_median']:.3f} m (medians), both within {_TOL.value} m {row['both_within_tol']:.1%}, "
               f"n {row['n']}", flush=True)
   if _JSON.value:
-    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(),
-                                 'software': cli.software_versions(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
+    cli.write_json(_JSON.value, {**cli.provenance(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'tol': _TOL.value,
                                  'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
                                  'rows': rows})

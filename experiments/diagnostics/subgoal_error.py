@@ -92,9 +92,7 @@ def main(argv):
             f"{row['copy_change_mse']:.4f}), still pixels {row['still_mse']:.4f}, "
             f"{row['changed_fraction']:.1%} changed, n {row['n']}{gated}", flush=True)
   if _JSON.value:
-    cli.write_json(_JSON.value, {'command': cli.command_line(), 'git_commit': cli.git_commit(),
-                                 'device': cli.device_description(),
-                                 'software': cli.software_versions(), 'eval_seed': _SEED.value,
+    cli.write_json(_JSON.value, {**cli.provenance(), 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'model': prov['planner'], 'rows': rows})
     print(f'wrote {_JSON.value}')
 
