@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from typing import Any, Iterable
@@ -42,16 +41,9 @@ def _jsonable(x):
 
 
 def git_commit() -> str | None:
-  """HEAD's commit, suffixed '-dirty' when the tree has uncommitted changes; None outside git."""
-  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  try:
-    head = subprocess.run(['git', 'rev-parse', 'HEAD'], cwd=root, capture_output=True, text=True,
-                          timeout=10, check=True).stdout.strip()
-    dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=root,
-                           capture_output=True, text=True, timeout=10).stdout.strip()
-  except (OSError, subprocess.SubprocessError):
-    return None
-  return head + ('-dirty' if dirty else '')
+  """HEAD's full commit, '-dirty' when the tree has uncommitted changes (envs.tabletop.version)."""
+  from envs.tabletop import version
+  return version.git_commit()
 
 
 def env_hash_of_dict(env_config: dict) -> str:
