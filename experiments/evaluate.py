@@ -127,7 +127,7 @@ def main(argv):
     for line in tables.milestone_lines(r['summary']):
       print(line)
     print(f"planner latency {r['plan_step_seconds']} s per plan step (batch {c.batch}); "
-          f"{r['episodes_per_second']} episodes/s on {base['device']}")
+          f"{r['episodes_per_second']} episodes/s on {' + '.join(out.get('pair_devices') or [base['device']])}")
   if _JSON.value:
     cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
     if os.path.exists(partial.partial_path(_JSON.value)):
