@@ -64,7 +64,8 @@ def write_oracle_stats(c, source) -> None:
   merged = {t: rollout.merge_oracle_stats([v[t] for v in per_refresh.values() if t in v]) for t in tasks}
   os.makedirs(c.workdir, exist_ok=True)
   cli.write_json(path, {'split': 'train', 'level': c.data.level, 'seed': c.data.seed,
-                        'episodes_per_refresh': c.data.episodes_per_refresh, **cli.provenance(), 'per_task': merged, 'per_refresh': per_refresh})
+                        'episodes_per_refresh': c.data.episodes_per_refresh, **cli.provenance(),
+                        'per_task': merged, 'per_refresh': per_refresh})
   for t in tasks:
     m = merged[t]
     print(f"[train_all] oracle {t}: {m['oracle_successes']}/{m['episodes']} ({100 * m['oracle_success_rate']:.1f}%), "
