@@ -448,6 +448,25 @@ def test_provenance_header_names_the_commit_the_caller_passes(monkeypatch):
   assert head['device'].startswith(f'{len(jax.devices())} x ') and 'jax' in head['software']
 
 
+def test_git_commit_is_read_once_so_checkpoints_and_jsons_agree(monkeypatch):
+  """A checkpoint saved after a commit made mid-run names the commit the run started with, as its JSONs do,
+  and a save runs no git subprocess."""
+  import subprocess
+  from cotdiff_jax.train import checkpoint
+  from envs.tabletop import version
+  monkeypatch.delenv('COTDIFF_GIT_COMMIT', raising=False)
+  version._head_at_first_read.cache_clear()
+  first_full, first_short = version.git_commit(), version.git_commit(short=True)
+  if first_full is None:
+    pytest.skip('not a git checkout')
+  assert first_full.removesuffix('-dirty').startswith(first_short.removesuffix('-dirty'))
+  assert first_full.endswith('-dirty') == first_short.endswith('-dirty')
+  def no_git(*a, **k):
+    raise AssertionError('git ran again')
+  monkeypatch.setattr(subprocess, 'run', no_git)
+  assert checkpoint.git_commit() == first_full and version.git_commit(short=True) == first_short
+
+
 def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
   import json as _json
   from experiments import report
