@@ -24,5 +24,8 @@ for m in $METHODS; do
     > .state/eval/eval_$TAG$m.log 2>&1; echo "$m rc=$? at $(( $(date +%s) - T0 )) s"
   xla_quiet .state/eval/eval_$TAG$m.log | tail -16 | cut -c1-250
 done
+# The compile cache too, so that a later call on a FRESH machine of the same kind skips most of the
+# 361-404 s before the first step (sessions 31-32): carry it back as .jaxcache_in/ (README).
+[ "${PACK_CACHE:-1}" = 1 ] && [ "$(left)" -gt 20 ] && bash experiments/device/pack_cache.sh ${CACHE_PARTS:-4}
 # unpack here with: cat eval_bundle.tar.part* | tar -xf -
 tar -cf - .state/eval | split -b 15M - $OUT/eval_bundle${TAG}.tar.part; echo "call took $(( $(date +%s) - T0 )) s"

@@ -23,4 +23,7 @@ for s in $STAGES; do
 done
 STAGES_OUT=$(for s in $STAGES; do ls -d $EXP/$s $EXP/${s}_partial 2>/dev/null; done)
 tar -cf - .state/$N $STAGES_OUT runs/$N/*/logs 2>/dev/null | split -b 15M - $OUT/$N.tar.part
+# The compile cache too, so that a later call on a FRESH machine of the same kind skips most of the
+# 361-404 s before the first step (sessions 31-32): carry it back as .jaxcache_in/ (README).
+[ "${PACK_CACHE:-1}" = 1 ] && [ "$(left)" -gt 20 ] && bash experiments/device/pack_cache.sh ${CACHE_PARTS:-4}
 echo "$N call took $(( $(date +%s) - T0 )) s"

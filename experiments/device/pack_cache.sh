@@ -6,5 +6,7 @@ MAX=${1:-4}
 [ -d .jax_cache ] || { echo "pack_cache: no .jax_cache"; exit 0; }
 KB=$(du -sk .jax_cache | cut -f1)
 if [ "$KB" -gt $(( MAX * 15 * 1024 )) ]; then echo "pack_cache: .jax_cache is ${KB} KiB, over $MAX parts; not packed"; exit 0; fi
+# Two scripts of one call may both pack: a stale part left by a longer first pack would corrupt the join.
+rm -f "$OUT"/jax_cache.tar.part*
 tar -cf - .jax_cache | split -b 15m -d - "$OUT/jax_cache.tar.part"
 ls -la "$OUT"/jax_cache.tar.part* | awk '{print "pack_cache:", $NF, $5}'
