@@ -232,15 +232,26 @@ class Models:
       return None
     return unet.scene_planes(prompt.bank_images, prompt.bank_mask, prompts.SCENE_BANK_INDEX)
 
-  def start(self, x0):
-    """x_0 as the planes E's input takes with unet.start_concat, else None."""
-    return layers.to_unit_range(x0) if start_concat_of(self.cfg) else None
+  def start(self, x0, prompt: Prompt | None = None):
+    """x_0 as the planes E's input takes with unet.start_concat, else None; with
+    unet.start_concat_words, zeros in episodes whose prompt has none of those words."""
+    if not start_concat_of(self.cfg):
+      return None
+    planes = layers.to_unit_range(x0)
+    words = tuple(model_option(self.cfg, 'unet.start_concat_words'))
+    if not words:
+      return planes
+    if prompt is None:
+      raise ValueError('unet.start_concat_words: the planes of x_0 depend on the prompt; pass it')
+    shown = jnp.isin(prompt.tokens, jnp.asarray(prompts.word_ids(words))).any(axis=-1)
+    chex.assert_shape(shown, (x0.shape[0],))
+    return jnp.where(shown[:, None, None, None, None], planes, 0.0)
 
   def episode_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
     ptok, pmask = self.encode_prompt(params, prompt)
     v0 = self._apply(params, x0, method=Planner.vision_tokens)
     return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask, scene=self.scene(prompt),
-                          start=self.start(x0))
+                          start=self.start(x0, prompt))
 
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:
@@ -249,7 +260,7 @@ class Models:
     if context is None:
       ptok, pmask = self.encode_prompt(params, prompt)
       za = self._apply(params, x0, xi, ptok, pmask, method=Planner.align_tokens)
-      scene, start = self.scene(prompt), self.start(x0)
+      scene, start = self.scene(prompt), self.start(x0, prompt)
     else:
       ptok, pmask, scene, start = context.prompt_tokens, context.prompt_mask, context.scene, context.start
       chex.assert_axis_dimension(context.v0, 0, xi.shape[0])
@@ -341,7 +352,7 @@ def to_uint8(images):
 # first, so weights saved before a switch existed match a config with that switch off.
 ABSENT_MEANS = {
     'unet.spatial_align': False, 'unet.attn_pos': False, 'unet.scene_concat': False,
-    'unet.start_concat': False,
+    'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0}

@@ -675,6 +675,37 @@ def test_start_concat_is_pixel_aligned_part_of_align():
   assert off['unet']['conv_in']['kernel'].shape[2] == (3 + 3 + unet_lib.SCENE_CHANNELS) * stem * stem
 
 
+def test_start_concat_words_show_x0_only_to_prompts_that_have_them():
+  """unet.start_concat_words: x_0's planes reach E in an episode whose prompt has one of the words and
+  are zeros in the others, so there a change of x_0 reaches E only through S; init_from lets the words
+  differ (a gate on an input, not a parameter); a word outside the vocabulary is refused by name."""
+  from cotdiff_jax.train import loop
+  from envs.tabletop import prompts
+  m, pp, data, prompt, x_t, t = concat_case(start_concat=True, start_concat_words=('restore',))
+  rid = prompts.word_id('restore')
+  tokens = jnp.where(prompt.tokens == rid, rid + 1, prompt.tokens).at[0, 0].set(rid)
+  prompt = models_lib.Prompt(tokens, prompt.img_ref, prompt.mask, prompt.bank_images, prompt.bank_mask)
+  planes = np.asarray(m.start(data['x0'], prompt))
+  np.testing.assert_allclose(planes[0], np.asarray(data['x0'][0], np.float32) / 127.5 - 1.0, atol=1e-6)
+  assert not planes[1].any()
+  np.testing.assert_array_equal(m.episode_context(pp, data['x0'], prompt).start, planes)
+  with pytest.raises(ValueError, match='pass it'):
+    m.start(data['x0'])
+  always = models_lib.make_models(tiny_cfg(start_concat=True))   # the same weights, x_0 shown to every prompt
+  keep = jnp.zeros((B, 3), bool)
+  out = np.asarray(unet_out(m, pp, data, prompt, x_t, t, keep))
+  ref = np.asarray(unet_out(always, pp, data, prompt, x_t, t, keep))
+  np.testing.assert_allclose(out[0], ref[0], atol=1e-6)
+  assert np.abs(out[1] - ref[1]).max() > 1e-4
+  cond = always.condition(pp, data['x0'], data['xi'], prompt)
+  blank = always.unet_cond(pp, x_t, t, data['xi'], cond.replace(start=cond.start.at[1].set(0.0)), 0, drop=keep)
+  np.testing.assert_allclose(out[1], np.asarray(blank)[1], atol=1e-6)
+  free = lambda c: loop._without_free_model_fields(dict(model_config=c.to_dict()))
+  assert free(m.cfg) == free(always.cfg)
+  with pytest.raises(ValueError, match='unet.start_concat_words'):
+    tiny_cfg(start_concat=True, start_concat_words=('nosuchword',))
+
+
 def test_grown_weights_compute_what_the_old_model_did():
   """train/grow: weights trained without some inert switches, grown into a model with them on, give the
   old model's output exactly (new parts start inert; the old x_0 channels move behind the new scene

@@ -90,10 +90,13 @@ def _env_without_version(meta: dict) -> dict:
 def _without_free_model_fields(meta: dict) -> dict:
   """meta without the model fields a continued run may change, since the weights' shapes do not depend
   on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU) and the heads' push_target (what
-  the push targets mean: a spatula-frame release may go on with block-frame targets). Keys added since
-  the weights were saved are filled in with what their absence means (models.ABSENT_MEANS)."""
+  the push targets mean: a spatula-frame release may go on with block-frame targets) and
+  unet.start_concat_words (which episodes show E x_0: a gate on an input, not a parameter). Keys added
+  since the weights were saved are filled in with what their absence means (models.ABSENT_MEANS)."""
   model = models_lib.fill_absent(meta.get('model_config') or {})
   model.pop('dtype', None)
+  if isinstance(model.get('unet'), dict):
+    model['unet'] = {k: v for k, v in model['unet'].items() if k != 'start_concat_words'}
   for head in ('policy', 'abstract'):
     if isinstance(model.get(head), dict):
       model[head].pop('push_target', None)

@@ -52,7 +52,13 @@ def _base() -> ml_collections.ConfigDict:
       # scene_concat. Off by default: at tiny scale it lifts the rearrange family (rearrange_then_restore
       # 15.7% against 2.0%, session 21) but halves the reasoning family (6.5% against 13.8%, session 22;
       # docs/training.md). An absent key (configs saved before it) means off.
-      start_concat=False))
+      start_concat=False,
+      # start_concat_words: with start_concat, E sees x_0 only in episodes whose prompt has one of these
+      # words (elsewhere its x_0 planes are zeros); () = always. ('restore',) shows x_0 to the two
+      # restore tasks only: at the gpu preset, x_0 shown to every task traded plain rearrange (-24
+      # points) for rearrange_then_restore (+21), since E drew restore pictures for prompts that ask for
+      # none (session 32, docs/results.md). A rule on the prompt's words, not a learned one.
+      start_concat_words=()))
   c.diffusion = ml_collections.ConfigDict(dict(
       # E denoises the change from the conditioning frame, not the frame, and predicts that change (x0)
       # directly: it is ~0 wherever nothing moves, so the untrained model already copies x_i and training
@@ -187,6 +193,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('unet.scene_concat', u.scene_concat, 'True or False')
   if not isinstance(u.get('start_concat', False), bool):
     bad('unet.start_concat', u.start_concat, 'True or False')
+  words, vocab = u.get('start_concat_words', ()), set(prompts.vocabulary())
+  if not isinstance(words, (tuple, list)) or not all(isinstance(w, str) and w.lower() in vocab for w in words):
+    bad('unet.start_concat_words', words, 'a tuple of words of envs/tabletop/vocab.txt, () for always')
   if not isinstance(u.frame_concat, bool):
     bad('unet.frame_concat', u.frame_concat, 'True or False')
   d = c.diffusion
