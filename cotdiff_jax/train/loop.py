@@ -96,7 +96,7 @@ def _without_free_model_fields(meta: dict) -> dict:
   model = models_lib.fill_absent(meta.get('model_config') or {})
   model.pop('dtype', None)
   if isinstance(model.get('unet'), dict):
-    model['unet'] = {k: v for k, v in model['unet'].items() if k != 'start_concat_words'}
+    model['unet'].pop('start_concat_words', None)
   for head in ('policy', 'abstract'):
     if isinstance(model.get(head), dict):
       model[head].pop('push_target', None)
