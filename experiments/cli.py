@@ -41,17 +41,14 @@ def apply_plain_flags(cfg, values: dict):
 
 
 def git_commit() -> str:
-  """The commit of the code this process runs, read when this module was imported (at the start of every
-  command): a long run that writes its JSON after a later commit must not name that one."""
-  return _COMMIT_AT_START
-
-
-def _read_git_commit() -> str:
+  """The commit of the code this process runs, as read at the start of the command: version.git_commit
+  reads git once per process, and this module's import (every command's first) makes that read, so a
+  long run that writes its JSON after a later commit does not name that one."""
   from envs.tabletop import version
   return version.git_commit(short=True) or 'unknown'
 
 
-_COMMIT_AT_START = _read_git_commit()
+git_commit()
 
 
 def command_line() -> str:

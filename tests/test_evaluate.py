@@ -440,9 +440,9 @@ def test_provenance_header_names_the_commit_the_caller_passes(monkeypatch):
   from cotdiff_jax.train import checkpoint
   from experiments import cli
   monkeypatch.setenv('COTDIFF_GIT_COMMIT', 'abc1234')
-  assert cli._read_git_commit() == 'abc1234' and checkpoint.git_commit() == 'abc1234'   # manifests too
+  assert cli.git_commit() == 'abc1234' and checkpoint.git_commit() == 'abc1234'   # manifests too
   monkeypatch.delenv('COTDIFF_GIT_COMMIT')
-  assert cli._read_git_commit() != 'abc1234' and checkpoint.git_commit() != 'abc1234'
+  assert cli.git_commit() != 'abc1234' and checkpoint.git_commit() != 'abc1234'
   head = cli.provenance()
   assert set(head) == {'command', 'git_commit', 'device', 'software'}
   assert head['device'].startswith(f'{len(jax.devices())} x ') and 'jax' in head['software']
@@ -464,7 +464,8 @@ def test_git_commit_is_read_once_so_checkpoints_and_jsons_agree(monkeypatch):
   def no_git(*a, **k):
     raise AssertionError('git ran again')
   monkeypatch.setattr(subprocess, 'run', no_git)
-  assert checkpoint.git_commit() == first_full and version.git_commit(short=True) == first_short
+  from experiments import cli
+  assert checkpoint.git_commit() == first_full and cli.git_commit() == first_short   # manifests and JSONs
 
 
 def test_loss_curves_sort_by_step_normalise_and_draw(tmp_path):
