@@ -381,11 +381,16 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
   methods = sorted({e['method'] for e in evals})
   vals = np.full((len(LEVELS), len(methods)), np.nan)
   bar_version = {}
-  # One bar per (level, method): the row of the newest benchmark version (oldest first, so it wins).
+  rows_alike = collections.Counter((e.get('level'), e['method'], benchmark_of(e)) for e in evals)
+  # One bar per (level, method): the row of the newest benchmark version (oldest first, so it wins);
+  # of several rows on that version, the last one given. The caption then names its file.
   for e in sorted(evals, key=lambda e: _version_sort_key(benchmark_of(e)), reverse=True):
     if e.get('level') in LEVELS:
       vals[LEVELS.index(e['level']), methods.index(e['method'])] = e['summary']['families']['overall']['mean']
-      bar_version[(e['level'], e['method'])] = benchmark_of(e)
+      which = benchmark_of(e)
+      if rows_alike[(e['level'], e['method'], which)] > 1 and e.get('_file'):
+        which += f" ({os.path.splitext(os.path.basename(e['_file']))[0]})"
+      bar_version[(e['level'], e['method'])] = which
   if np.isfinite(vals).any():
     p = os.path.join(fig_dir, 'fig6_generalization.png')
     render.write_png(p, bar_figure(list(LEVELS), methods, vals))
@@ -394,7 +399,8 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
                          for lv in LEVELS if any((lv, m) in bar_version for m in methods))
     md += ['## Generalization (Fig. 6)', '', f'![generalization]({rel(p)})', '',
            f'Overall success (0-100 %, grid every 20 %) per level, left to right {", ".join(LEVELS)}; bars: {legend}. '
-           f'Each bar is the newest benchmark version measured for it ({versions}); its episodes and seeds are in '
+           f'Each bar is the newest benchmark version measured for it, of several rows on it the last given, named '
+           f'by its file ({versions}); its episodes and seeds are in '
            'the tables above.', '']
   # Fig. 4: subgoal chains beside ground truth.
   gen_methods = [m for m in methods if m not in ('abstract', 'oracle_subgoal')] or ['cotdiff']

@@ -660,6 +660,21 @@ def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
   assert 'L1: oracle_subgoal 0.3.0' in out.read_text()                  # the bar is the newest row's
 
 
+def test_report_bar_of_two_rows_on_one_version_is_the_last_given_and_named(tmp_path):
+  import json as _json
+  from experiments import report
+  files = []
+  for name, solved in (('first', 2), ('second', 7)):
+    files.append(tmp_path / f'{name}.json')
+    files[-1].write_text(_json.dumps(_eval_doc([_merge_outcome('rearrange', 0, solved)])))
+  out = tmp_path / 'results.md'
+  args = ['--out', str(out), '--fig_dir', str(tmp_path / 'img')]
+  assert report.main(['--evals', ','.join(map(str, files))] + args) == 0
+  assert 'L1: oracle_subgoal 0.3.0 (second)' in out.read_text()
+  assert report.main(['--evals', ','.join(map(str, files[::-1]))] + args) == 0
+  assert 'L1: oracle_subgoal 0.3.0 (first)' in out.read_text()
+
+
 def test_report_names_rows_that_would_read_alike_by_their_file():
   from experiments import report
   narrow, wide = _eval_doc([_merge_outcome('rearrange', 0, 2)]), _eval_doc([_merge_outcome('rearrange', 0, 5)])
