@@ -225,3 +225,29 @@ def test_tasks_at_level_match_where_combo_exists_and_eval_refuses_others_up_fron
   c.level, c.tasks = 'L3-combo', ('rearrange', 'sweep_without_exceeding')
   with pytest.raises(ValueError, match='tasks that exist at L3-combo'):
     eval_configs.validate(c)
+
+
+def test_combo_split_counts_each_episode_under_its_appended_instruction():
+  from cotdiff_jax.eval import combo_split
+  from envs import rollout
+  n, success = 8, '11010010'
+  task = registry.get_task('rearrange', 'L3-combo')
+  keys = rollout.episode_keys('rearrange', 'L3-combo', 'eval', 0, 0, n)
+  spec = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda k: task.sample(k, 'L3-combo', CFG)))(keys))
+  from_text = np.array([' then stack ' in prompts.to_string(spec.prompt_tokens[j], spec.prompt_img_ref[j],
+                                                           spec.prompt_mask[j]) for j in range(n)])
+  kinds = combo_split.appended_kinds('rearrange', 0, n)
+  np.testing.assert_array_equal(kinds == combo.STACK, from_text)
+  assert 0 < from_text.sum() < n                      # both kinds occur, so a swap would show
+  won = np.array([c == '1' for c in success])
+  doc = {'level': 'L3-combo', 'split': 'eval', 'benchmark_version': CFG.version,
+         'outcomes': [{'task': 'rearrange', 'seed': 0, 'episodes': n, 'successes': int(won.sum()),
+                       'success_by_episode': success}]}
+  out = combo_split.split(doc)
+  assert out['all'] == out['rearrange']
+  for kind, sel in (('stack', from_text), ('rotate', ~from_text)):
+    cell = out['rearrange'][kind]
+    assert (cell['successes'], cell['episodes']) == (int(won[sel].sum()), int(sel.sum()))
+    assert cell['low'] <= cell['rate'] <= cell['high']
+  with pytest.raises(ValueError, match='L3-combo'):
+    combo_split.split(dict(doc, level='L1'))
