@@ -240,7 +240,7 @@ def test_combo_split_counts_each_episode_under_its_appended_instruction():
   np.testing.assert_array_equal(kinds == combo.STACK, from_text)
   assert 0 < from_text.sum() < n                      # both kinds occur, so a swap would show
   won = np.array([c == '1' for c in success])
-  doc = {'level': 'L3-combo', 'split': 'eval', 'benchmark_version': CFG.version,
+  doc = {'level': 'L3-combo', 'split': 'eval', 'benchmark_version': CFG.version, 'method': 'cotdiff',
          'outcomes': [{'task': 'rearrange', 'seed': 0, 'episodes': n, 'successes': int(won.sum()),
                        'success_by_episode': success}]}
   out = combo_split.split(doc)
@@ -251,3 +251,6 @@ def test_combo_split_counts_each_episode_under_its_appended_instruction():
     assert cell['low'] <= cell['rate'] <= cell['high']
   with pytest.raises(ValueError, match='L3-combo'):
     combo_split.split(dict(doc, level='L1'))
+  with pytest.raises(ValueError, match='per-episode'):
+    bare = {k: v for k, v in doc['outcomes'][0].items() if k != 'success_by_episode'}
+    combo_split.split(dict(doc, outcomes=[bare]))

@@ -58,6 +58,8 @@ def split(doc: dict, record_dirs=()) -> dict:
       for k in range(len(KINDS)):
         sel = kinds == k
         c[k] += (int(success[sel].sum()), int(sel.sum()))
+  if not counts:
+    raise ValueError('no outcome has per-episode successes (success_by_episode); give the run\'s --records dir')
   return {name: {KINDS[k]: _cell(int(c[k, 0]), int(c[k, 1])) for k in range(len(KINDS))}
           for name, c in counts.items()}
 

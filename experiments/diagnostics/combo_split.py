@@ -19,7 +19,8 @@ import sys
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument('evals', nargs='+', help='experiments.evaluate --json files at L3-combo')
-  ap.add_argument('--labels', default=None, help="the table's names of the files, comma-separated (default: file names)")
+  ap.add_argument('--labels', default=None,
+                  help="the table's names of the files, comma-separated (default: file names)")
   ap.add_argument('--records', action='append', default=[], help='per-episode records dir (evaluate --records)')
   ap.add_argument('--json', default=None, help='write the split here')
   args = ap.parse_args(argv)
