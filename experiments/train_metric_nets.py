@@ -3,6 +3,8 @@
   python -m experiments.train_metric_nets                      # tiny preset, CPU, a few minutes
   python -m experiments.train_metric_nets --preset gpu --out runs/metric_nets
   python -m experiments.train_metric_nets --data data/rearrange_L1_train_s0,data/same_shape_L1_train_s0
+  python -m experiments.train_metric_nets --preset gpu --nets probe,contrastive --out runs/metric_nets
+      # train two nets, keep the feature net already frozen in --out (same env config, checked)
 
 Train-split oracle rollouts are generated on device (envs.rollout) unless --data names saved datasets;
 keyframes of successful episodes are split by episode into train / held-out; each net is trained, then
@@ -82,16 +84,44 @@ def load_table(dirs) -> tuple[dict, dict]:
   return featlib.concat_tables(tables, renumber=False), featlib.concat_tables(pairs, renumber=False), env_cfg
 
 
+def kept_nets(out_dir: str, nets, env_hash: str) -> dict:
+  """Summaries of the frozen nets in out_dir that this run does not train (`nets` names those it does).
+  Each must exist, have passed and come from the same env config, or the directory would mix nets of
+  two benchmarks: raises with what is wrong."""
+  from cotdiff_jax.metrics import validate as val
+  kept = {}
+  for name in val.NET_NAMES:
+    if name in nets:
+      continue
+    _, meta = val.load_frozen(out_dir, name)   # raises if missing, failed or tampered with
+    if meta.get('env_config_hash') != env_hash:
+      raise ValueError(f'{out_dir}/{name}.json was trained on env config {meta.get("env_config_hash")}, '
+                       f'this run\'s data is {env_hash}: train all three nets (--nets all) or point --out '
+                       'at a directory of nets from this config')
+    kept[name] = dict(sha256=meta['sha256'], label=meta['label'], validation=meta['validation'], kept=True)
+  return kept
+
+
+def parse_nets(text: str) -> tuple[str, ...]:
+  from cotdiff_jax.metrics import validate as val
+  if text == 'all':
+    return tuple(val.NET_NAMES)
+  nets = tuple(n.strip() for n in text.split(',') if n.strip())
+  bad = [n for n in nets if n not in val.NET_NAMES]
+  if bad or not nets:
+    raise ValueError(f'--nets {text!r}: names {bad or "none"}; allowed: all, or a comma list of {list(val.NET_NAMES)}')
+  return nets
+
+
 def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str, seed: int = 0,
-                          log_every: int = 100, pairs: dict | None = None) -> dict:
+                          log_every: int = 100, pairs: dict | None = None, nets=None) -> dict:
   """The whole job on an in-memory keyframe table (and per-episode prompt pairs, by default taken
-  from the table's own bank columns); returns the summary written to index.json."""
+  from the table's own bank columns); returns the summary written to index.json. `nets` (default all
+  three) names the nets to train; the others must already be frozen in out_dir from the same env
+  config and are kept as they are (checked before any training)."""
   import jax
   from cotdiff_jax.metrics import features as featlib
-  from cotdiff_jax.metrics import instruction as instrlib
-  from cotdiff_jax.metrics import probe as probelib
   from cotdiff_jax.metrics import validate as val
-  from envs.tabletop import prompts
 
   views = list(env_cfg.get('views', ['top', 'front']))
   if 'top' not in views:
@@ -108,11 +138,31 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
   common = dict(env_config=env_cfg, env_config_hash=_env_hash(env_cfg), seed=seed,
                 train_keyframes=int(len(train['episode'])), held_out_keyframes=int(len(held['episode'])),
                 steps={n: steps_of(n) for n in ('feat', 'probe', 'clip')}, batch=bs,
+                clip_batch=preset.get('clip_batch', bs),
                 git_commit=_cli.git_commit(), command=_cli.command_line())
-  summary = {'out': out_dir, 'nets': {}}
+  nets = tuple(val.NET_NAMES) if nets is None else tuple(nets)
+  summary = {'out': out_dir, 'nets': kept_nets(out_dir, nets, common['env_config_hash'])}
+  if 'features' in nets:
+    _train_features(train, held, views, preset, steps_of, bs, lr, seed, log_every, k_feat, out_dir, common,
+                    summary)
+  if 'probe' in nets:
+    _train_probe(train, held, top_index, preset, steps_of, bs, lr, seed, log_every, k_probe, out_dir,
+                 common, summary)
+  if 'contrastive' in nets:
+    _train_contrastive(table, held, pairs, preset, steps_of, bs, lr, seed, log_every, k_clip, out_dir,
+                       common, summary)
+  summary['nets'] = {n: summary['nets'][n] for n in val.NET_NAMES}
+  summary['passed'] = all(n['validation']['passed'] for n in summary['nets'].values())
+  with open(os.path.join(out_dir, 'index.json'), 'w') as f:
+    json.dump(summary, f, indent=1, default=val._json_default)
+  return summary
 
+
+def _train_features(train, held, views, preset, steps_of, bs, lr, seed, log_every, k_feat, out_dir, common,
+                    summary):
+  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import validate as val
   clock = time.time()
-  # Feature net.
   feat_cfg = dict(widths=list(preset['feat_widths']), feature_dim=preset['feat_dim'])
   h, w = train['images'].shape[2:4]
   featlib.check_resolution(len(views), h, w, len(feat_cfg['widths']))
@@ -124,8 +174,13 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
   summary['nets']['features'] = _freeze(out_dir, 'features', fparams, feat_cfg, fval, fhist, common,
                                         featlib.FEATURE_NAME, clock)
 
+
+def _train_probe(train, held, top_index, preset, steps_of, bs, lr, seed, log_every, k_probe, out_dir, common,
+                 summary):
+  from cotdiff_jax.metrics import features as featlib
+  from cotdiff_jax.metrics import probe as probelib
+  from cotdiff_jax.metrics import validate as val
   clock = time.time()
-  # Position probe.
   probe_cfg = dict(width=preset['probe_width'], top_index=top_index, tol_m=probelib.DEFAULT_TOL)
   pnet = probelib.PositionProbe(probe_cfg['width'])
   q = featlib.MAX_PICKABLE
@@ -137,8 +192,14 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
   summary['nets']['probe'] = _freeze(out_dir, 'probe', pparams, probe_cfg, pval, phist, common,
                                      probelib.PROBE_NAME, clock)
 
+
+def _train_contrastive(table, held, pairs, preset, steps_of, bs, lr, seed, log_every, k_clip, out_dir, common,
+                       summary):
+  """One row per episode: the prompt against the episode's final observation."""
+  from cotdiff_jax.metrics import instruction as instrlib
+  from cotdiff_jax.metrics import validate as val
+  from envs.tabletop import prompts
   clock = time.time()
-  # Prompt-image contrastive model (one row per episode).
   clip_cfg = dict(vocab_size=prompts.vocab_size(), widths=list(preset['clip_widths']), dim=preset['clip_dim'],
                   max_images=preset.get('max_images', 6))
   cnet = instrlib.PromptImageModel(clip_cfg['vocab_size'], tuple(clip_cfg['widths']), clip_cfg['dim'],
@@ -150,16 +211,13 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
   init_b = {k: v[:2] for k, v in tr_pairs.items()}
   cparams = cnet.init(k_clip, init_b['final'], init_b['prompt_tokens'], init_b['prompt_img_ref'],
                       init_b['prompt_mask'], init_b['bank_images'], init_b['bank_mask'])['params']
-  cbs = min(bs, len(tr_pairs['final']))
+  # A contrastive row encodes 1 + max_images images, so its batch may be set apart (clip_batch).
+  cbs = min(preset.get('clip_batch', bs), len(tr_pairs['final']))
   cparams, chist = val.fit(lambda p, b: instrlib.contrastive_loss(cnet, p, b), cparams, tr_pairs,
                            steps_of('clip'), cbs, lr, seed, log_every, 'contrastive')
   cval = val.validate_contrastive(instrlib.make_embed_fns(cnet, cparams), ho_pairs)
   summary['nets']['contrastive'] = _freeze(out_dir, 'contrastive', cparams, clip_cfg, cval, chist, common,
                                            instrlib.CONTRASTIVE_NAME, clock)
-  summary['passed'] = all(n['validation']['passed'] for n in summary['nets'].values())
-  with open(os.path.join(out_dir, 'index.json'), 'w') as f:
-    json.dump(summary, f, indent=1, default=val._json_default)
-  return summary
 
 
 def _freeze(out_dir, name, params, cfg, validation, history, common, label, started=None):
@@ -187,12 +245,23 @@ def main(argv=None) -> int:
   ap.add_argument('--tasks', default=None, help='comma-separated tasks (default: the preset\'s)')
   ap.add_argument('--episodes', type=int, default=None, help='train-split episodes per task')
   ap.add_argument('--steps', type=int, default=None, help='optimizer steps per net')
+  for net, what in (('feat', 'feature net'), ('probe', 'probe'), ('clip', 'contrastive model')):
+    ap.add_argument(f'--{net}_steps', type=int, default=None, help=f'optimizer steps of the {what} (over --steps)')
+  ap.add_argument('--clip_batch', type=int, default=None,
+                  help="the contrastive model's batch (default: the preset's batch); each row is 1 + 6 images")
   ap.add_argument('--data', default=None, help='comma-separated saved dataset dirs instead of rollouts')
   ap.add_argument('--height', type=int, default=None)
   ap.add_argument('--width', type=int, default=None)
   ap.add_argument('--seed', type=int, default=7, help='train-split seed stream for the metric data')
   ap.add_argument('--out', default=DEFAULT_OUT)
+  ap.add_argument('--nets', default='all',
+                  help='nets to train: all, or a comma list of features, probe, contrastive; the others are '
+                       'kept from --out, which must hold them frozen from the same env config')
   args = ap.parse_args(argv)
+  try:
+    nets = parse_nets(args.nets)
+  except ValueError as e:
+    ap.error(str(e))
   preset = dict(PRESETS[args.preset])
   if args.tasks:
     preset['tasks'] = tuple(args.tasks.split(','))
@@ -202,13 +271,25 @@ def main(argv=None) -> int:
       if k == 'steps':
         for n in ('feat', 'probe', 'clip'):
           preset.pop(f'{n}_steps', None)
+  for k in ('feat_steps', 'probe_steps', 'clip_steps', 'clip_batch'):
+    v = getattr(args, k)
+    if v is not None:
+      if v < 1:
+        ap.error(f'--{k} must be at least 1, got {v}')
+      preset[k] = v
+  from cotdiff_jax.metrics import validate as val
+  for name in set(val.NET_NAMES) - set(nets):   # before the rollouts: a missing net fails in seconds
+    try:
+      val.load_frozen(args.out, name)
+    except (FileNotFoundError, ValueError) as e:
+      ap.error(f'--nets {args.nets} keeps {name} from --out {args.out}, which cannot: {e}')
   t0 = time.time()
   if args.data:
     table, pairs, env_cfg = load_table(args.data.split(','))
   else:
     table, pairs, env_cfg = generate_table(preset['tasks'], preset['episodes'], preset['rollout_batch'],
                                     args.seed, args.height, args.width)
-  summary = train_validate_freeze(table, env_cfg, preset, args.out, seed=0, pairs=pairs)
+  summary = train_validate_freeze(table, env_cfg, preset, args.out, seed=0, pairs=pairs, nets=nets)
   print(f'[done] {time.time() - t0:.0f}s; nets in {args.out} '
         f'({"all passed" if summary["passed"] else "SOME FAILED validation"})')
   return 0 if summary['passed'] else 1

@@ -147,6 +147,32 @@ def test_frozen_nets_load_with_checksum_and_refuse_tampering(frozen, tmp_path):
     val.load_frozen(bad, 'probe')
 
 
+def test_training_a_subset_keeps_the_other_frozen_nets_and_refuses_another_env(frozen, tmp_path):
+  import shutil
+  from experiments import train_metric_nets
+  out, summary, table = frozen
+  part = str(tmp_path / 'part')
+  shutil.copytree(out, part)
+  before = {n: open(os.path.join(part, f'{n}.npz'), 'rb').read() for n in ('features', 'contrastive')}
+  env_cfg = {'views': ['top', 'front'], 'height': H, 'width': W}
+  quick = dict(PRESET, probe_steps=20)
+  got = train_metric_nets.train_validate_freeze(table, env_cfg, quick, part, seed=0, log_every=0, nets=('probe',))
+  for n in ('features', 'contrastive'):   # untouched, and reported with their recorded checksums
+    assert open(os.path.join(part, f'{n}.npz'), 'rb').read() == before[n]
+    assert got['nets'][n]['sha256'] == summary['nets'][n]['sha256'] and got['nets'][n]['kept']
+  assert got['nets']['probe']['sha256'] != summary['nets']['probe']['sha256']   # 20 steps, not 300
+  assert json.load(open(os.path.join(part, 'index.json')))['nets']['probe']['sha256'] == got['nets']['probe']['sha256']
+  with pytest.raises(ValueError, match='env config'):
+    train_metric_nets.train_validate_freeze(table, dict(env_cfg, width=2 * W), quick, part, seed=0,
+                                            log_every=0, nets=('probe',))
+  with pytest.raises(FileNotFoundError):
+    train_metric_nets.train_validate_freeze(table, env_cfg, quick, str(tmp_path / 'empty'), seed=0,
+                                            log_every=0, nets=('probe',))
+  assert train_metric_nets.parse_nets('all') == val.NET_NAMES
+  with pytest.raises(ValueError, match='allowed'):
+    train_metric_nets.parse_nets('probe,clip')
+
+
 def test_state_grounded_score_tells_right_from_wrong_subgoals(frozen):
   out, _, table = frozen
   bundle = val.load_metric_nets(out)
