@@ -179,11 +179,13 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
     gen.setdefault(key, []).append(a['subgoals'][v])
     ref.setdefault(key, []).append(gt['subgoals'][gt['valid'].astype(bool)])
   rows = []
+  no_fid = dict(fid=float('nan'), n_generated=0, n_reference=0, kid=float('nan'), kid_std=float('nan'), kid_subset=0)
   for key in sorted(gen):
     g, r = np.concatenate(gen[key]), np.concatenate(ref[key])
     if min(len(g), len(r)) < 4:
       continue
-    f = fidlib.fid_and_kid(nets['feature_fn'](g), nets['feature_fn'](r))
+    f = (fidlib.fid_and_kid(nets['feature_fn'](g), nets['feature_fn'](r)) if nets.get('feature_fn') is not None
+         else dict(no_fid, n_generated=len(g), n_reference=len(r)))
     m = np.concatenate(ground[key]) if key in ground else np.zeros(0, bool)
     rows.append(dict(method=key[0], family=key[1][0], level=key[1][1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
                      kid=f['kid'], kid_std=f['kid_std'], kid_subset=f['kid_subset'],
@@ -215,14 +217,14 @@ def _score_chain(name, grp, chain, gt, nets, ground, curves) -> None:
   # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
   both = v & gt['valid'].astype(bool)
   e_idx, t_idx = np.nonzero(both)
-  if e_idx.size:
+  if e_idx.size and nets.get('decode_fn') is not None:
     kp = gt['obj_pos'].shape[2]
     res = probelib.state_grounded_score(nets['decode_fn'], chain['subgoals'][e_idx, t_idx],
                                         chain['shape'][e_idx], chain['texture'][e_idx],
                                         gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
     ground.setdefault((name, grp), []).append(res['matched'])
   ok = gt['success'].astype(bool)
-  if ok.any():
+  if ok.any() and nets.get('score_fn') is not None:
     last = gt['steps'][ok].astype(int)
     final = gt['observations'][ok][np.arange(ok.sum()), last]
     prompt = {k: chain[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
@@ -237,18 +239,28 @@ def fidelity_table(rows: list[dict], nets: dict) -> str:
     return '_No generated subgoals with matching oracle_subgoal records: nothing to compare._'
   lines = ['| method | family | level | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
            '|---|---|---|---|---|---|---|']
+  no_probe = nets.get('decode_fn') is None
   for r in rows:
     if r['method'] == GT_ROW:   # the probe's own accuracy on the oracle's keyframes; no FID against itself
       lines.append(f"| {r['method']} | {r['family']} | {r['level']} | - | - | - | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
       continue
-    lines.append(f"| {r['method']} | {r['family']} | {r['level']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])} "
-                 f"| {r['n_gen']} / {r['n_ref']} | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
+    if nets.get('feature_fn') is None:
+      fid, kid = 'n/a (no validated feature net)', 'n/a'
+    else:
+      fid = f"{r['fid']:.3f}"
+      kid = fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])
+    grounded = 'n/a (no validated probe)' if no_probe else f"{_fmt_float(r['grounded'])} ({r['grounded_n']})"
+    lines.append(f"| {r['method']} | {r['family']} | {r['level']} | {fid} | {kid} | {r['n_gen']} / {r['n_ref']} | {grounded} |")
   return '\n'.join(lines)
 
 
 def checksum_lines(nets: dict) -> str:
-  return '\n'.join(f"- {name}: {nets['names'][name]}, sha256 `{nets['checksums'][name][:16]}`, validation "
-                   f"passed" for name in ('features', 'probe', 'contrastive'))
+  lines = [f"- {name}: {nets['names'][name]}, sha256 `{nets['checksums'][name][:16]}`, validation passed"
+           for name in ('features', 'probe', 'contrastive') if name in nets['checksums']]
+  from cotdiff_jax.metrics import validate as val
+  lines += [f"- {name}: {nets['names'][name]}, **not used** (so no {val.NET_USES[name]}): {why}"
+            for name, why in nets.get('unavailable', {}).items()]
+  return '\n'.join(lines)
 
 
 # ----------------------------------------------------------------------------------------- figures
@@ -415,10 +427,12 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
     rows, curves = image_metrics(recs, nets)
     md += ['## Image fidelity (Table 3) and state-grounded score', '',
            f"FID and KID of generated subgoals against the oracle's keyframes of the same episodes "
-           f"(closed loop: each subgoal from the current observation), features: **{nets['names']['features']}**. "
+           f"(closed loop: each subgoal from the current observation), features: **{nets['names']['features']}**"
+           f"{'' if nets.get('feature_fn') is not None else ' (not used: it did not load, below)'}. "
            'FID depends on the sample counts (reported); compare only at equal n; prefer KID for small sets. '
            f"State-grounded score: fraction of subgoals whose every object the {nets['names']['probe']} reads "
-           'within 0.05 m of where the oracle has it after the same step.', '', fidelity_table(rows, nets), '',
+           'within 0.05 m of where the oracle has it after the same step'
+           f"{'' if nets.get('decode_fn') is not None else ' (not measured: the probe did not load, below)'}.", '', fidelity_table(rows, nets), '',
            'Metric nets (frozen):', '', checksum_lines(nets), '']
     if curves:
       p = os.path.join(fig_dir, 'fig5_instruction_following.png')
@@ -513,7 +527,10 @@ def main(argv=None) -> int:
   nets = None
   if args.metric_nets:
     from cotdiff_jax.metrics import validate as val
-    nets = val.load_metric_nets(args.metric_nets)
+    # The metrics of the nets that passed validation; one that did not is named in the report, not used.
+    nets = val.load_metric_nets(args.metric_nets, partial=True)
+    for name, why in nets['unavailable'].items():
+      print(f'WARNING: metric net {name} not used ({val.NET_USES[name]} left out): {why}', file=sys.stderr)
   build_report(evals, recs, nets, args.fig_dir, args.out)
   print(f'wrote {args.out} and figures in {args.fig_dir}')
   return 0

@@ -277,3 +277,41 @@ def test_report_renders_tables_and_figures_from_saved_records(frozen, tmp_path):
   for fig in ('fig4_chains_cotdiff.png', 'fig5_instruction_following.png', 'fig6_generalization.png'):
     with open(tmp_path / 'img' / fig, 'rb') as f:
       assert f.read(8) == b'\x89PNG\r\n\x1a\n'
+
+
+def test_report_with_a_net_that_did_not_pass_gives_the_other_metrics_and_names_it(frozen, tmp_path):
+  import shutil
+  from cotdiff_jax.eval import records
+  from experiments import report
+  out, summary, _ = frozen
+  part = str(tmp_path / 'nets')
+  shutil.copytree(out, part)
+  with open(os.path.join(part, 'probe.json')) as f:
+    meta = json.load(f)
+  meta['validation']['passed'] = False          # as train_metric_nets writes a probe that failed
+  with open(os.path.join(part, 'probe.json'), 'w') as f:
+    json.dump(meta, f)
+  with pytest.raises(ValueError):
+    val.load_metric_nets(part)                  # evaluation's reach error needs all three: strict
+  bundle = val.load_metric_nets(part, partial=True)
+  assert bundle['decode_fn'] is None and bundle['feature_fn'] is not None and bundle['score_fn'] is not None
+  assert set(bundle['unavailable']) == {'probe'}
+  chains = synthetic_chains(6, seed=77)
+  rec_dir = tmp_path / 'records'
+  for method, noise in (('oracle_subgoal', 0), ('cotdiff', 30)):
+    meta = dict(method=method, task='rearrange', level='L1', split='eval', seed=0)
+    records.save_records(str(rec_dir), records.record_name(method, 'rearrange', 'L1', 0),
+                         _records(method, chains, noise), meta)
+  md = str(tmp_path / 'results.md')
+  (tmp_path / 'no_evals').mkdir()
+  assert report.main(['--evals', str(tmp_path / 'no_evals'), '--records', str(rec_dir), '--metric_nets', part,
+                      '--out', md, '--fig_dir', str(tmp_path / 'img')]) == 0
+  text = open(md).read()
+  row = [l for l in text.splitlines() if l.startswith('| cotdiff | rearrange | L1 |')]
+  assert len(row) == 1 and row[0].endswith('| n/a (no validated probe) |') and 'n/a (no validated feature' not in row[0]
+  assert not any(l.startswith(f'| {report.GT_ROW} | rearrange |') for l in text.splitlines())   # no probe row
+  assert '**not used** (so no state-grounded score and reach error)' in text
+  assert summary['nets']['contrastive']['sha256'][:16] in text and summary['nets']['probe']['sha256'][:16] not in text
+  assert '## Instruction following per generation step (Fig. 5)' in text
+  with pytest.raises(ValueError, match='no metric net'):
+    val.load_metric_nets(str(tmp_path / 'img'), partial=True)

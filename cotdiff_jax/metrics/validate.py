@@ -214,14 +214,14 @@ def validate_contrastive(embed_fns, pairs: dict, min_final_over_first: float = 0
 # ----------------------------------------------------------------------------------------- the bundle
 
 def build_nets(spec: dict):
-  """Flax modules from a saved net config (the 'config' entry of each frozen net's JSON)."""
-  return {
-      'features': featlib.FeatureNet(tuple(spec['features']['widths']), spec['features']['feature_dim']),
-      'probe': probelib.PositionProbe(spec['probe']['width']),
-      'contrastive': instrlib.PromptImageModel(spec['contrastive']['vocab_size'],
-                                               tuple(spec['contrastive']['widths']), spec['contrastive']['dim'],
-                                               spec['contrastive'].get('max_images', 6)),
+  """Flax modules from saved net configs (the 'config' entry of each frozen net's JSON), one per name in spec."""
+  make = {
+      'features': lambda c: featlib.FeatureNet(tuple(c['widths']), c['feature_dim']),
+      'probe': lambda c: probelib.PositionProbe(c['width']),
+      'contrastive': lambda c: instrlib.PromptImageModel(c['vocab_size'], tuple(c['widths']), c['dim'],
+                                                         c.get('max_images', 6)),
   }
+  return {name: make[name](c) for name, c in spec.items()}
 
 
 def load_feature_fn(directory: str, image_shape: tuple | None = None):
@@ -240,20 +240,39 @@ def load_feature_fn(directory: str, image_shape: tuple | None = None):
   return featlib.make_feature_fn(net, params), featlib.FEATURE_NAME, meta['sha256']
 
 
-def load_metric_nets(directory: str) -> dict:
-  """Frozen nets -> dict(feature_fn, decode_fn, score_fn, names, checksums, meta); each checked."""
-  out = {'checksums': {}, 'meta': {}}
+NET_USES = {'features': 'FID / KID', 'probe': 'state-grounded score and reach error',
+            'contrastive': 'instruction following (Fig. 5)'}
+
+
+def load_metric_nets(directory: str, partial: bool = False) -> dict:
+  """Frozen nets -> dict(feature_fn, decode_fn, score_fn, names, checksums, meta, unavailable); each checked.
+
+  By default all three must load (exist, passed validation, checksum intact) or this raises. With
+  partial=True a net that cannot load is left out, its function is None and unavailable[name] says
+  why, so a report can give the metrics the validated nets support; raises if none loads."""
+  out = {'checksums': {}, 'meta': {}, 'unavailable': {}}
   params = {}
   for name in NET_NAMES:
-    params[name], meta = load_frozen(directory, name)
+    try:
+      params[name], meta = load_frozen(directory, name)
+    except (FileNotFoundError, ValueError) as e:
+      if not partial:
+        raise
+      out['unavailable'][name] = str(e)
+      continue
     out['checksums'][name] = meta['sha256']
     out['meta'][name] = meta
-  spec = {name: out['meta'][name]['config'] for name in NET_NAMES}
-  nets = build_nets(spec)
-  top = out['meta']['probe']['config'].get('top_index', 0)
-  out['feature_fn'] = featlib.make_feature_fn(nets['features'], params['features'])
-  out['decode_fn'] = probelib.make_decode_fn(nets['probe'], params['probe'], top)
-  out['score_fn'] = instrlib.make_score_fn(nets['contrastive'], params['contrastive'])
+  if not params:
+    raise ValueError(f'no metric net in {directory!r} loads: ' + '; '.join(out['unavailable'].values()))
+  hashes = {out['meta'][n].get('env_config_hash') for n in params}
+  if len(hashes) > 1:
+    raise ValueError(f'metric nets in {directory!r} come from different env configs {sorted(map(str, hashes))}')
+  nets = build_nets({name: out['meta'][name]['config'] for name in params})
+  out['feature_fn'] = featlib.make_feature_fn(nets['features'], params['features']) if 'features' in nets else None
+  out['decode_fn'] = (probelib.make_decode_fn(nets['probe'], params['probe'],
+                                              out['meta']['probe']['config'].get('top_index', 0))
+                      if 'probe' in nets else None)
+  out['score_fn'] = instrlib.make_score_fn(nets['contrastive'], params['contrastive']) if 'contrastive' in nets else None
   out['names'] = {'features': featlib.FEATURE_NAME, 'probe': probelib.PROBE_NAME,
                   'contrastive': instrlib.CONTRASTIVE_NAME}
   return out
