@@ -135,12 +135,14 @@ def train_validate_freeze(table: dict, env_cfg: dict, preset: dict, out_dir: str
   from experiments import cli as _cli
   steps, bs, lr = preset['steps'], preset['batch'], preset['lr']
   steps_of = lambda net: preset.get(f'{net}_steps', steps)
+  nets = tuple(val.NET_NAMES) if nets is None else tuple(nets)
+  # Steps of the nets this run trains only: a kept net's own JSON holds its steps.
+  short = {'features': 'feat', 'probe': 'probe', 'contrastive': 'clip'}
   common = dict(env_config=env_cfg, env_config_hash=_env_hash(env_cfg), seed=seed,
                 train_keyframes=int(len(train['episode'])), held_out_keyframes=int(len(held['episode'])),
-                steps={n: steps_of(n) for n in ('feat', 'probe', 'clip')}, batch=bs,
+                steps={short[n]: steps_of(short[n]) for n in nets}, batch=bs,
                 clip_batch=preset.get('clip_batch', bs),
                 git_commit=_cli.git_commit(), command=_cli.command_line())
-  nets = tuple(val.NET_NAMES) if nets is None else tuple(nets)
   summary = {'out': out_dir, 'nets': kept_nets(out_dir, nets, common['env_config_hash'])}
   if 'features' in nets:
     _train_features(train, held, views, preset, steps_of, bs, lr, seed, log_every, k_feat, out_dir, common,
