@@ -84,17 +84,17 @@ def load_table(dirs) -> tuple[dict, dict]:
   return featlib.concat_tables(tables, renumber=False), featlib.concat_tables(pairs, renumber=False), env_cfg
 
 
-def kept_nets(out_dir: str, nets, env_hash: str) -> dict:
+def kept_nets(out_dir: str, nets, env_hash: str | None = None) -> dict:
   """Summaries of the frozen nets in out_dir that this run does not train (`nets` names those it does).
-  Each must exist, have passed and come from the same env config, or the directory would mix nets of
-  two benchmarks: raises with what is wrong."""
+  Each must exist, have passed and (when env_hash is given) come from the same env config, or the
+  directory would mix nets of two benchmarks: raises with what is wrong."""
   from cotdiff_jax.metrics import validate as val
   kept = {}
   for name in val.NET_NAMES:
     if name in nets:
       continue
     _, meta = val.load_frozen(out_dir, name)   # raises if missing, failed or tampered with
-    if meta.get('env_config_hash') != env_hash:
+    if env_hash is not None and meta.get('env_config_hash') != env_hash:
       raise ValueError(f'{out_dir}/{name}.json was trained on env config {meta.get("env_config_hash")}, '
                        f'this run\'s data is {env_hash}: train all three nets (--nets all) or point --out '
                        'at a directory of nets from this config')
@@ -279,12 +279,10 @@ def main(argv=None) -> int:
       if v < 1:
         ap.error(f'--{k} must be at least 1, got {v}')
       preset[k] = v
-  from cotdiff_jax.metrics import validate as val
-  for name in set(val.NET_NAMES) - set(nets):   # before the rollouts: a missing net fails in seconds
-    try:
-      val.load_frozen(args.out, name)
-    except (FileNotFoundError, ValueError) as e:
-      ap.error(f'--nets {args.nets} keeps {name} from --out {args.out}, which cannot: {e}')
+  try:   # before the rollouts, so a missing net fails in seconds; the env config is checked on the data
+    kept_nets(args.out, nets)
+  except (FileNotFoundError, ValueError) as e:
+    ap.error(f'--nets {args.nets} keeps the other nets from --out {args.out}, which cannot: {e}')
   t0 = time.time()
   if args.data:
     table, pairs, env_cfg = load_table(args.data.split(','))

@@ -1,6 +1,7 @@
 """F's actions in L3-combo rotate episodes with oracle subgoals: does F ever put an object down in place?"""
 import json, re, sys, numpy as np
 from cotdiff_jax.eval import records
+from envs.tabletop.tasks.base import wrap_angle
 out = {}
 for task in sys.argv[2].split(','):
   name = records.record_name('oracle_subgoal', task, 'L3-combo', 0)
@@ -13,7 +14,7 @@ for task in sys.argv[2].split(','):
     n = int(a['steps'][i])
     act = a['actions'][i, :n]
     travel = np.linalg.norm(act[:, 3:5] - act[:, 0:2], axis=1)
-    turn = np.rad2deg(np.abs((act[:, 5] - act[:, 2] + np.pi) % (2 * np.pi) - np.pi))
+    turn = np.rad2deg(np.abs(np.asarray(wrap_angle(act[:, 5] - act[:, 2]))))
     rows.append(dict(angle=m.group(1), success=bool(a['success'][i]), steps=n,
                      last_travel_m=round(float(travel[-1]), 3), last_turn_deg=round(float(turn[-1]), 1),
                      min_travel_m=round(float(travel.min()), 3)))

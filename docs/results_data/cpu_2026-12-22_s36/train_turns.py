@@ -2,6 +2,7 @@
 the L3-combo rotate asks for a turn in place of 15..180 degrees."""
 import json, sys, numpy as np, jax
 from envs import rollout
+from envs.tabletop.tasks.base import wrap_angle
 from envs.tabletop import config as envcfg, env as envlib
 TASKS = ('rearrange', 'rearrange_then_restore', 'same_texture', 'same_shape', 'manipulate_old_neighbor',
          'pick_in_order_then_restore')
@@ -12,7 +13,7 @@ for task in TASKS:
   c = jax.tree.map(np.asarray, rollout.make_rollout_fn(env)(keys))
   a = c['actions'][c['action_valid']]
   travel = np.linalg.norm(a[:, 3:5] - a[:, 0:2], axis=1)
-  turn = np.abs((a[:, 5] - a[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+  turn = np.abs(np.asarray(wrap_angle(a[:, 5] - a[:, 2])))
   inplace = travel < 0.05
   r = dict(actions=int(len(a)), in_place=int(inplace.sum()),
            turn_deg_ge15=int((turn >= np.deg2rad(15)).sum()),
