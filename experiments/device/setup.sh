@@ -1,9 +1,12 @@
 # sourced by every device call: wheels of the packages the GPU image lacks, compile cache in the tree
-# Once per machine: two scripts of one call (training beside evaluation) must not reinstall under each other.
+# Once per machine: scripts of one call started together (training beside evaluation) must not install
+# under each other, so the check and the install hold one lock; the others wait, then find it done.
+exec 9>/tmp/cotdiff_setup.lock; flock 9
 if [ ! -f /tmp/site/.installed ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whlgpu/*.whl || exit 1
   touch /tmp/site/.installed
 fi
+flock -u 9
 export PYTHONPATH=/tmp/site:$PWD
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 # MEMFRAC=0.45 lets two processes share the card (the models are small and latency-bound).
