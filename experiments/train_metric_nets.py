@@ -9,7 +9,8 @@
 Train-split oracle rollouts are generated on device (envs.rollout) unless --data names saved datasets;
 keyframes of successful episodes are split by episode into train / held-out; each net is trained, then
 validated on the held-out episodes (cotdiff_jax/metrics/validate.py) and frozen into --out as
-<name>.npz + <name>.json with the sha256 of its params. A net that fails validation is still written
+<name>.npz + <name>.json with the sha256 of its params. The rollouts' keyframes are kept in
+--data_cache, so a second run (another --nets, after a cut-off call) skips the rollouts. A net that fails validation is still written
 (for inspection) but marked passed=false, and load_frozen refuses it. Exit status 1 if any failed.
 """
 from __future__ import annotations
@@ -82,6 +83,43 @@ def load_table(dirs) -> tuple[dict, dict]:
     offset += int(arrays['success'].shape[0])
     env_cfg = env_cfg or meta['env_config']
   return featlib.concat_tables(tables, renumber=False), featlib.concat_tables(pairs, renumber=False), env_cfg
+
+
+def data_key(tasks, episodes: int, seed: int, height: int | None, width: int | None) -> dict:
+  """What fixes the rollouts' keyframes: a saved copy is reused only where every field matches."""
+  from envs.tabletop.version import BENCHMARK_VERSION
+  return dict(benchmark_version=BENCHMARK_VERSION, tasks=list(tasks), episodes=int(episodes), seed=int(seed),
+              height=height, width=width, split='train', level='L1')
+
+
+def data_cache_path(cache_dir: str, key: dict) -> str:
+  import hashlib
+  digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+  return os.path.join(cache_dir, f'keyframes_{digest}.npz')
+
+
+def save_data_cache(path: str, key: dict, table: dict, pairs: dict, env_cfg: dict) -> None:
+  """Written whole to a temporary name, then renamed: an interrupted write leaves no file to reuse."""
+  os.makedirs(os.path.dirname(path) or '.', exist_ok=True)
+  arrays = {f'table/{k}': v for k, v in table.items()}
+  arrays.update({f'pairs/{k}': v for k, v in pairs.items()})
+  meta = json.dumps(dict(key=key, env_config=env_cfg), sort_keys=True)
+  tmp = path + '.tmp.npz'
+  np.savez(tmp, __meta__=np.array(meta), **arrays)
+  os.replace(tmp, path)
+
+
+def load_data_cache(path: str, key: dict):
+  """(table, pairs, env config) saved under this exact key, or None (no file, or another key)."""
+  if not os.path.exists(path):
+    return None
+  with np.load(path, allow_pickle=False) as z:
+    meta = json.loads(str(z['__meta__']))
+    if meta['key'] != json.loads(json.dumps(key)):
+      return None
+    table = {k.split('/', 1)[1]: z[k] for k in z.files if k.startswith('table/')}
+    pairs = {k.split('/', 1)[1]: z[k] for k in z.files if k.startswith('pairs/')}
+  return table, pairs, meta['env_config']
 
 
 def kept_nets(out_dir: str, nets, env_hash: str | None = None) -> dict:
@@ -252,6 +290,10 @@ def main(argv=None) -> int:
   ap.add_argument('--clip_batch', type=int, default=None,
                   help="the contrastive model's batch (default: the preset's batch); each row is 1 + 6 images")
   ap.add_argument('--data', default=None, help='comma-separated saved dataset dirs instead of rollouts')
+  ap.add_argument('--data_cache', default=os.path.join('runs', 'metric_nets_data'),
+                  help="the rollouts' keyframes are saved here and reused by a later run with the same tasks, "
+                       "episodes, seed, resolution and benchmark version (about 2.3 GB at the gpu preset); "
+                       "'' turns it off")
   ap.add_argument('--height', type=int, default=None)
   ap.add_argument('--width', type=int, default=None)
   ap.add_argument('--seed', type=int, default=7, help='train-split seed stream for the metric data')
@@ -287,8 +329,18 @@ def main(argv=None) -> int:
   if args.data:
     table, pairs, env_cfg = load_table(args.data.split(','))
   else:
-    table, pairs, env_cfg = generate_table(preset['tasks'], preset['episodes'], preset['rollout_batch'],
-                                    args.seed, args.height, args.width)
+    key = data_key(preset['tasks'], preset['episodes'], args.seed, args.height, args.width)
+    path = data_cache_path(args.data_cache, key) if args.data_cache else None
+    cached = load_data_cache(path, key) if path else None
+    if cached:
+      table, pairs, env_cfg = cached
+      print(f'[data] reusing the keyframes of an earlier run with the same rollouts: {path}', flush=True)
+    else:
+      table, pairs, env_cfg = generate_table(preset['tasks'], preset['episodes'], preset['rollout_batch'],
+                                             args.seed, args.height, args.width)
+      if path:
+        save_data_cache(path, key, table, pairs, env_cfg)
+        print(f'[data] keyframes saved for a later run (--nets, say) to reuse: {path}', flush=True)
   summary = train_validate_freeze(table, env_cfg, preset, args.out, seed=0, pairs=pairs, nets=nets)
   print(f'[done] {time.time() - t0:.0f}s; nets in {args.out} '
         f'({"all passed" if summary["passed"] else "SOME FAILED validation"})')

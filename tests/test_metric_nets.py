@@ -315,3 +315,26 @@ def test_report_with_a_net_that_did_not_pass_gives_the_other_metrics_and_names_i
   assert '## Instruction following per generation step (Fig. 5)' in text
   with pytest.raises(ValueError, match='no metric net'):
     val.load_metric_nets(str(tmp_path / 'img'), partial=True)
+
+
+def test_saved_rollout_keyframes_are_reused_only_under_the_same_key(tmp_path):
+  from experiments import train_metric_nets as tmn
+  chains = synthetic_chains(6, seed=3)
+  table = featlib.keyframe_table(chains, with_bank=False)
+  pairs = instrlib.episode_pairs_from_chain(chains)
+  env_cfg = {'views': ['top', 'front'], 'height': H, 'width': W}
+  key = tmn.data_key(('rearrange', 'same_shape'), 6, 7, None, None)
+  path = tmn.data_cache_path(str(tmp_path), key)
+  assert tmn.load_data_cache(path, key) is None          # nothing saved yet
+  tmn.save_data_cache(path, key, table, pairs, env_cfg)
+  got_table, got_pairs, got_cfg = tmn.load_data_cache(path, key)
+  assert got_cfg == env_cfg and set(got_table) == set(table) and set(got_pairs) == set(pairs)
+  for k in table:
+    np.testing.assert_array_equal(got_table[k], table[k])
+    assert got_table[k].dtype == table[k].dtype
+  for k in pairs:
+    np.testing.assert_array_equal(got_pairs[k], pairs[k])
+  other = tmn.data_key(('rearrange', 'same_shape'), 6, 8, None, None)   # another seed stream
+  assert tmn.data_cache_path(str(tmp_path), other) != path
+  assert tmn.load_data_cache(path, other) is None         # a file under another key is never taken
+  assert os.listdir(tmp_path) == [os.path.basename(path)]  # no temporary left behind
