@@ -32,6 +32,7 @@ _STEPS = flags.DEFINE_integer('ddim_steps', None, 'DDIM steps per subgoal (0 = m
 _METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (feature net)')
 _INCEPTION = flags.DEFINE_string('inception', None, 'Inception-v3 weights .npz (instead of the feature net)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'progress bar over episodes (--noprogress for log files)')
 
 
 def main(argv):
@@ -65,6 +66,9 @@ def main(argv):
   settings = evallib.settings_from_config(c)
   generate = chainlib.make_generator(models, settings, use_align=_METHOD.value == 'cotdiff')
   pools = {}
+  from tqdm import tqdm
+  bar = tqdm(total=len(c.tasks) * c.episodes, unit='ep', desc='fidelity', disable=not _PROGRESS.value,
+             dynamic_ncols=True)
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
     run = rollout.make_rollout_fn(env)
@@ -78,7 +82,9 @@ def main(argv):
         pools.setdefault((fam, mode), ([], []))
         pools[(fam, mode)][0].append(g)
         pools[(fam, mode)][1].append(t)
-    print(f'[fidelity] {task}: {c.episodes} episodes generated', flush=True)
+      bar.update(n)
+    bar.write(f'[fidelity] {task}: {c.episodes} episodes generated')
+  bar.close()
   rows = []
   for (fam, mode), (gs, ts) in sorted(pools.items()):
     rows.append(dict(family=fam, mode=mode,
