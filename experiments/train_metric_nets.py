@@ -292,7 +292,7 @@ def main(argv=None) -> int:
   ap.add_argument('--data', default=None, help='comma-separated saved dataset dirs instead of rollouts')
   ap.add_argument('--data_cache', default=os.path.join('runs', 'metric_nets_data'),
                   help="the rollouts' keyframes are saved here and reused by a later run with the same tasks, "
-                       "episodes, seed, resolution and benchmark version (about 2.3 GB at the gpu preset); "
+                       "episodes, seed, resolution and benchmark version (about 4 GB at the gpu preset); "
                        "'' turns it off")
   ap.add_argument('--height', type=int, default=None)
   ap.add_argument('--width', type=int, default=None)
