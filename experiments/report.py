@@ -208,14 +208,26 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
 GT_ROW = 'oracle keyframes (reference)'
 
 
+def on_oracle_path(chain: dict, gt: dict, tol_m: float | None = None) -> np.ndarray:
+  """bool [N, T]: before step t, every active pickable of `chain`'s run stood within tol_m (table xy,
+  the probe's tolerance by default) of where it stood in the oracle-subgoal run `gt` of the same episode."""
+  from cotdiff_jax.metrics import probe as probelib
+  tol_m = probelib.DEFAULT_TOL if tol_m is None else tol_m
+  t = chain['valid'].shape[1]
+  kp = chain['obj_pos'].shape[2]
+  dist = np.linalg.norm(chain['obj_pos'][:, :t, :, :2] - gt['obj_pos'][:, :t, :, :2], axis=-1)
+  return np.all((dist <= tol_m) | ~chain['active'][:, None, :kp].astype(bool), axis=-1)
+
+
 def _score_chain(name, grp, chain, gt, nets, ground, curves) -> None:
   """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`, which
   also holds the episodes' prompts) against the oracle's positions and final observation in the same
   episodes (`gt`), appended to ground[(name, grp)] and the curve of name (and level)."""
   from cotdiff_jax.metrics import instruction as instrlib, probe as probelib
   v = chain['valid'].astype(bool)
-  # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode.
-  both = v & gt['valid'].astype(bool)
+  # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode,
+  # only where both runs stood in the same state before step t.
+  both = v & gt['valid'].astype(bool) & on_oracle_path(chain, gt)
   e_idx, t_idx = np.nonzero(both)
   if e_idx.size and nets.get('decode_fn') is not None:
     kp = gt['obj_pos'].shape[2]
@@ -431,7 +443,9 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
            f"{'' if nets.get('feature_fn') is not None else ' (not used: it did not load, below)'}. "
            'FID depends on the sample counts (reported); compare only at equal n; prefer KID for small sets. '
            f"State-grounded score: fraction of subgoals whose every object the {nets['names']['probe']} reads "
-           'within 0.05 m of where the oracle has it after the same step'
+           'within 0.05 m of where the oracle has it after the same step, counted only at steps the '
+           "method's run took from the oracle run's state (every object within 0.05 m of it; after a "
+           "divergence the oracle's next keyframe belongs to another scene)"
            f"{'' if nets.get('decode_fn') is not None else ' (not measured: the probe did not load, below)'}.", '', fidelity_table(rows, nets), '',
            'Metric nets (frozen):', '', checksum_lines(nets), '']
     if curves:

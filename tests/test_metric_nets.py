@@ -338,3 +338,27 @@ def test_saved_rollout_keyframes_are_reused_only_under_the_same_key(tmp_path):
   assert tmn.data_cache_path(str(tmp_path), other) != path
   assert tmn.load_data_cache(path, other) is None         # a file under another key is never taken
   assert os.listdir(tmp_path) == [os.path.basename(path)]  # no temporary left behind
+
+
+def test_state_grounded_score_counts_only_steps_taken_from_the_oracle_runs_state(frozen):
+  from experiments import report
+  out, _, _ = frozen
+  nets = val.load_metric_nets(out, partial=True)
+  chains = synthetic_chains(6, seed=77)
+  gt = _records('oracle_subgoal', chains)
+  same = _records('cotdiff', chains)                    # the oracle's own subgoals from its own states
+  off = _records('cotdiff', chains)
+  off['obj_pos'] = off['obj_pos'].copy()
+  off['obj_pos'][:3, 1:, 0, 0] += 0.2                   # episodes 0-2 leave the oracle's path after step 0
+  assert report.on_oracle_path(same, gt).all()
+  path = report.on_oracle_path(off, gt)
+  assert path[:3, 0].all() and not path[:3, 1:].any() and path[3:].all()
+  inactive = dict(off, active=off['active'].copy())
+  inactive['active'][:3, 0] = False                     # a slot not in use cannot leave the path
+  assert report.on_oracle_path(inactive, gt).all()
+  for arrays, n in ((same, 6 * N), (off, 6 * N - 3 * (N - 1))):
+    recs = {('oracle_subgoal', 'rearrange', 'L1', 0): (gt, {}), ('cotdiff', 'rearrange', 'L1', 0): (arrays, {})}
+    rows, _ = report.image_metrics(recs, nets)
+    row, = [r for r in rows if r['method'] == 'cotdiff']
+    ref, = [r for r in rows if r['method'] == report.GT_ROW]
+    assert row['grounded_n'] == n and ref['grounded_n'] == 6 * N   # the reference row keeps every step
