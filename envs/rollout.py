@@ -164,6 +164,20 @@ def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None):
 
   # run.compile(keys) -> an executable for keys of that shape, called as exe(run.place(keys)); lets a
   # caller compile several tasks' rollouts in parallel threads (XLA compiles outside the GIL).
-  run.compile = lambda keys: jitted.lower(place(keys)).compile()
+  run.lower = lambda keys: jitted.lower(place(keys))
+  run.compile = lambda keys: run.lower(keys).compile()
   run.place = place
   return run
+
+
+def compile_in_parallel(runs: dict, keys: dict) -> dict:
+  """{name: executable} of each make_rollout_fn run at the shape of keys[name]. Tracing runs in this
+  thread, one run after the other (JAX does not promise that concurrent tracing is safe); XLA's
+  compiles, most of the time and outside the GIL, run in parallel threads, so several tasks' rollouts
+  cost about one compile where there are as many cores. Call an executable as
+  exe(runs[name].place(keys))."""
+  from concurrent.futures import ThreadPoolExecutor
+  lowered = {name: runs[name].lower(keys[name]) for name in runs}
+  with ThreadPoolExecutor(max_workers=max(1, len(runs))) as pool:
+    futures = {name: pool.submit(lowered[name].compile) for name in runs}
+    return {name: f.result() for name, f in futures.items()}

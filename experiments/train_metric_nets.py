@@ -46,6 +46,7 @@ def generate_table(tasks, episodes: int, batch: int, seed: int, height: int | No
   from cotdiff_jax.metrics import features as featlib
   from cotdiff_jax.metrics import instruction as instrlib
   tables, pairs, env_cfg, offset = [], [], None, 0
+  envs, runs = {}, {}
   for task in tasks:
     cfg = envcfg.env_config(task, 'L1')
     if height:
@@ -54,14 +55,21 @@ def generate_table(tasks, episodes: int, batch: int, seed: int, height: int | No
       cfg.width = width
     if views:
       cfg.views = tuple(views)
-    env = envlib.make_env(task, 'L1', cfg)
-    run = rollout.make_rollout_fn(env)
-    b = min(batch, episodes)
-    b -= b % len(jax.devices()) or 0
+    envs[task] = envlib.make_env(task, 'L1', cfg)
+    runs[task] = rollout.make_rollout_fn(envs[task])
+  b = min(batch, episodes)
+  b -= b % len(jax.devices()) or 0
+  # Every chunk has b episodes, so one executable per task serves them all; the tasks' compiles,
+  # most of this function's time, run side by side.
+  t0 = time.time()
+  exe = rollout.compile_in_parallel(runs, {t: rollout.episode_keys(t, 'L1', 'train', seed, 0, b) for t in tasks})
+  print(f'[data] {len(tasks)} rollouts compiled in {time.time() - t0:.1f}s', flush=True)
+  for task in tasks:
+    env, run = envs[task], runs[task]
     t0 = time.time()
     for start in range(0, episodes, b):
       keys = rollout.episode_keys(task, 'L1', 'train', seed, start, b)
-      chain = jax.tree.map(np.asarray, run(keys))
+      chain = jax.tree.map(np.asarray, exe[task](run.place(keys)))
       tables.append(featlib.keyframe_table(chain, with_bank=False, episode_offset=offset))
       pairs.append(instrlib.episode_pairs_from_chain(chain, episode_offset=offset))
       offset += b

@@ -72,10 +72,7 @@ class OnDeviceSource(_Source):
     """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
     the same shapes, so later refreshes reuse them)."""
     if self._exe is None:
-      from concurrent.futures import ThreadPoolExecutor
-      with ThreadPoolExecutor(max_workers=len(self.tasks)) as pool:
-        futures = {t: pool.submit(self._fns[t].compile, keys[t]) for t in self.tasks}
-        self._exe = {t: f.result() for t, f in futures.items()}
+      self._exe = self._rollout.compile_in_parallel(self._fns, keys)
     return self._exe
 
   def chains(self, refresh: int) -> dict:
