@@ -9,9 +9,10 @@
 Train-split oracle rollouts are generated on device (envs.rollout) unless --data names saved datasets;
 keyframes of successful episodes are split by episode into train / held-out; each net is trained, then
 validated on the held-out episodes (cotdiff_jax/metrics/validate.py) and frozen into --out as
-<name>.npz + <name>.json with the sha256 of its params. The rollouts' keyframes are kept in
---data_cache, so a second run (another --nets, after a cut-off call) skips the rollouts. A net that fails validation is still written
+<name>.npz + <name>.json with the sha256 of its params. A net that fails validation is still written
 (for inspection) but marked passed=false, and load_frozen refuses it. Exit status 1 if any failed.
+The rollouts' keyframes are kept in --data_cache, so a second run (another --nets, or after a cut-off
+device call) skips the rollouts.
 """
 from __future__ import annotations
 
