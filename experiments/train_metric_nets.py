@@ -133,14 +133,19 @@ def load_data_cache(path: str, key: dict):
 
 def kept_nets(out_dir: str, nets, env_hash: str | None = None) -> dict:
   """Summaries of the frozen nets in out_dir that this run does not train (`nets` names those it does).
-  Each must exist, have passed and (when env_hash is given) come from the same env config, or the
-  directory would mix nets of two benchmarks: raises with what is wrong."""
+  Each must exist, match its checksum and (when env_hash is given) come from the same env config, or
+  the directory would mix nets of two benchmarks: raises with what is wrong. A kept net that failed
+  validation stays failed (load_frozen refuses it to every table) and does not stop the others'
+  training: a failed probe must not cost the contrastive model its run."""
   from cotdiff_jax.metrics import validate as val
   kept = {}
   for name in val.NET_NAMES:
     if name in nets:
       continue
-    _, meta = val.load_frozen(out_dir, name)   # raises if missing, failed or tampered with
+    _, meta = val.load_frozen(out_dir, name, require_passed=False)   # raises if missing or tampered with
+    if not meta.get('validation', {}).get('passed', False):
+      print(f'[{name}] kept as it is in {out_dir}, FAILED validation (unusable until retrained with '
+            f'--nets {name}): {meta.get("validation")}', flush=True)
     if env_hash is not None and meta.get('env_config_hash') != env_hash:
       raise ValueError(f'{out_dir}/{name}.json was trained on env config {meta.get("env_config_hash")}, '
                        f'this run\'s data is {env_hash}: train all three nets (--nets all) or point --out '
@@ -309,7 +314,8 @@ def main(argv=None) -> int:
   ap.add_argument('--out', default=DEFAULT_OUT)
   ap.add_argument('--nets', default='all',
                   help='nets to train: all, or a comma list of features, probe, contrastive; the others are '
-                       'kept from --out, which must hold them frozen from the same env config')
+                       'kept from --out, which must hold them frozen from the same env config (a kept net '
+                       'that failed validation stays failed)')
   args = ap.parse_args(argv)
   try:
     nets = parse_nets(args.nets)

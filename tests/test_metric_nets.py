@@ -154,12 +154,20 @@ def test_training_a_subset_keeps_the_other_frozen_nets_and_refuses_another_env(f
   part = str(tmp_path / 'part')
   shutil.copytree(out, part)
   before = {n: open(os.path.join(part, f'{n}.npz'), 'rb').read() for n in ('features', 'contrastive')}
+  # A kept net that failed validation does not stop the run; it stays failed and fails the summary.
+  meta_path = os.path.join(part, 'contrastive.json')
+  meta = json.load(open(meta_path))
+  meta['validation'] = dict(meta['validation'], passed=False)
+  json.dump(meta, open(meta_path, 'w'))
   env_cfg = {'views': ['top', 'front'], 'height': H, 'width': W}
   quick = dict(PRESET, probe_steps=20)
   got = train_metric_nets.train_validate_freeze(table, env_cfg, quick, part, seed=0, log_every=0, nets=('probe',))
   for n in ('features', 'contrastive'):   # untouched, and reported with their recorded checksums
     assert open(os.path.join(part, f'{n}.npz'), 'rb').read() == before[n]
     assert got['nets'][n]['sha256'] == summary['nets'][n]['sha256'] and got['nets'][n]['kept']
+  assert not got['nets']['contrastive']['validation']['passed'] and not got['passed']
+  with pytest.raises(ValueError, match='did not pass'):
+    val.load_frozen(part, 'contrastive')
   assert got['nets']['probe']['sha256'] != summary['nets']['probe']['sha256']   # 20 steps, not 300
   assert json.load(open(os.path.join(part, 'index.json')))['nets']['probe']['sha256'] == got['nets']['probe']['sha256']
   with pytest.raises(ValueError, match='env config'):

@@ -58,8 +58,9 @@ def save_frozen(directory: str, name: str, params, meta: dict) -> str:
   return checksum
 
 
-def load_frozen(directory: str, name: str) -> tuple[dict, dict]:
-  """(params, meta); raises if files are missing, the net failed validation or the checksum differs."""
+def load_frozen(directory: str, name: str, require_passed: bool = True) -> tuple[dict, dict]:
+  """(params, meta); raises if files are missing, the checksum differs or (unless require_passed is
+  False: kept only to sit beside retrained nets, never used) the net failed validation."""
   npz, js = os.path.join(directory, f'{name}.npz'), os.path.join(directory, f'{name}.json')
   if not (os.path.isfile(npz) and os.path.isfile(js)):
     raise FileNotFoundError(f'metric net {name!r} not found in {directory!r}: train it with '
@@ -74,7 +75,7 @@ def load_frozen(directory: str, name: str) -> tuple[dict, dict]:
   if got != meta['sha256']:
     raise ValueError(f'{npz}: params checksum {got[:12]} != recorded {meta["sha256"][:12]}: '
                      'the file changed after freezing')
-  if not meta.get('validation', {}).get('passed', False):
+  if require_passed and not meta.get('validation', {}).get('passed', False):
     raise ValueError(f'metric net {name!r} in {directory!r} did not pass validation: '
                      f'{meta.get("validation")}')
   return params, meta
