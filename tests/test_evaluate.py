@@ -275,7 +275,7 @@ def test_probe_reach_error_uses_decoded_subgoal_positions():
             'obj_pos': obj_pos, 'subgoals': np.zeros((n, t, 1, 8, 8, 3), np.uint8),
             'shape': np.zeros((n, k), np.int32), 'texture': np.zeros((n, k), np.int32)}
 
-  def decode(images, shape, texture):       # the probe reads object 0 at (0.5, 0.13), object 1 unmoved
+  def decode(images, shape, texture, ref_pos=None, valid=None):   # object 0 read at (0.5, 0.13), 1 unmoved
     out = np.zeros((images.shape[0], 6, 2))
     out[:, 0] = (0.5, 0.13)
     return out

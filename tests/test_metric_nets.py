@@ -6,6 +6,7 @@ import json
 import os
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -194,6 +195,29 @@ def test_state_grounded_score_tells_right_from_wrong_subgoals(frozen):
   bad = probelib.state_grounded_score(bundle['decode_fn'], t['images'], t['shape'], t['texture'],
                                       wrong, valid)
   assert good['score'] >= 0.6 and bad['score'] <= 0.2, (good['score'], bad['score'])
+
+
+def test_lookalike_objects_are_matched_to_the_reference_as_a_group():
+  # A heatmap with two peaks (cells (2, 3) and (6, 10) of 8 x 16): two look-alike objects share it.
+  logits = np.full((8, 16), -10.0, np.float32)
+  logits[2, 3], logits[6, 10] = 5.0, 4.0
+  peaks = np.asarray(probelib.decode_peaks(jnp.asarray(logits), 3))
+  single = np.asarray(probelib.decode_xy(jnp.asarray(logits)))
+  np.testing.assert_allclose(peaks[0], single, atol=1e-6)          # the strongest peak is decode_xy's
+  assert np.linalg.norm(peaks[1] - peaks[0]) > 0.2                  # the second is the other object
+  # Objects 0 and 1 look alike (slot order says nothing), object 2 looks different.
+  ref = np.array([[peaks[1], peaks[0], [0.6, 0.0]]])               # the reference lists them swapped
+  xy = np.array([[peaks[0], peaks[0], [0.7, 0.0]]])                 # each query's own peak
+  cand = np.stack([peaks, peaks, np.tile([[0.7, 0.0]], (3, 1))])[None]
+  shape, texture = np.array([[1, 1, 1]]), np.array([[2, 2, 3]])
+  valid = np.ones((1, 3), bool)
+  got = probelib.assign_lookalikes(xy, cand, shape, texture, ref, valid)
+  np.testing.assert_allclose(got[0, :2], ref[0, :2], atol=1e-6)    # the group matches, as a set
+  np.testing.assert_allclose(got[0, 2], [0.7, 0.0])                 # a unique look keeps its decode
+  alone = probelib.assign_lookalikes(xy, cand, shape, texture, ref, np.array([[True, False, True]]))
+  np.testing.assert_allclose(alone, xy)                              # one valid member: no group
+  assert probelib.subgoal_match(got, ref, valid, tol=0.05).tolist() == [False]   # object 2 is 0.1 off
+  assert probelib.subgoal_match(got[:, :2], ref[:, :2], valid[:, :2]).tolist() == [True]
 
 
 def test_normalized_instruction_score_rises_to_one_along_the_gt_chain(frozen):

@@ -238,10 +238,12 @@ def probe_reach_error(arrays: dict, decode_fn, tol: float = 0.05) -> np.ndarray:
   if not len(idx):
     return out
   e, s = idx[:, 0], idx[:, 1]
-  dec = decode_fn(arrays['subgoals'][e, s], arrays['shape'][e], arrays['texture'][e])[:, :kp, :2]
   before = arrays['obj_pos'][e, s, :, :2]
   after = arrays['obj_pos'][e, s + 1, :, :2]
   active = arrays['active'][e]
+  # Look-alike objects (a sweep's particles) are matched to where objects of their look ended.
+  dec = decode_fn(arrays['subgoals'][e, s], arrays['shape'][e], arrays['texture'][e],
+                  ref_pos=after, valid=active)[:, :kp, :2]
   moved = active & (np.linalg.norm(dec - before, axis=-1) > tol)
   sel = np.where(moved.any(-1, keepdims=True), moved, active)
   d = np.linalg.norm(after - dec, axis=-1)

@@ -7,7 +7,8 @@ image has x = 0.25 + (r + 0.5) * 0.5 / H, y = -0.5 + (c + 0.5) * 1.0 / W). Train
 the renderer's id images (pixels of slot k are id k + 1), so no labelling is involved.
 
 The state-grounded score of a set of generated subgoals is the fraction of them whose every active
-pickable is decoded within `tol` metres of where the reference (ground-truth) keyframe has it.
+pickable is decoded within `tol` metres of where the reference (ground-truth) keyframe has it; objects
+that look alike (one shape and texture) are matched to the reference as a group (assign_lookalikes).
 Needs the 'top' view; single-view front-only runs cannot use this score.
 """
 from __future__ import annotations
@@ -76,13 +77,9 @@ def probe_loss(net: PositionProbe, params, batch, top_index: int = 0):
   return loss, {'ce': loss, 'visible': use.mean()}
 
 
-def decode_xy(logits, radius: int = 2):
-  """Heatmap logits [..., h, w] -> table xy [..., 2]: argmax cell, then soft-argmax within `radius`
-  cells of it (a plain soft-argmax would average two look-alike objects into the space between)."""
+def _refine(logits, pr, pc, radius: int):
+  """Soft-argmax of logits [..., h, w] within `radius` cells of the cells (pr, pc) -> table xy [..., 2]."""
   *lead, h, w = logits.shape
-  flat = logits.reshape(*lead, h * w)
-  peak = jnp.argmax(flat, axis=-1)
-  pr, pc = peak // w, peak % w
   rr, cc = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing='ij')
   near = ((jnp.abs(rr - pr[..., None, None]) <= radius) & (jnp.abs(cc - pc[..., None, None]) <= radius))
   z = jnp.where(near, logits, -jnp.inf)
@@ -92,18 +89,80 @@ def decode_xy(logits, radius: int = 2):
   (x0, x1), (y0, y1) = assets.WORKSPACE_X, assets.WORKSPACE_Y
   x = x0 + (r + 0.5) / h * (x1 - x0)
   y = y0 + (c + 0.5) / w * (y1 - y0)
-  return jnp.stack([x, y], -1)
+  return jnp.stack([x, y], -1), near
+
+
+def _argmax_cell(logits):
+  *lead, h, w = logits.shape
+  peak = jnp.argmax(logits.reshape(*lead, h * w), axis=-1)
+  return peak // w, peak % w
+
+
+def decode_xy(logits, radius: int = 2):
+  """Heatmap logits [..., h, w] -> table xy [..., 2]: argmax cell, then soft-argmax within `radius`
+  cells of it (a plain soft-argmax would average two look-alike objects into the space between)."""
+  return _refine(logits, *_argmax_cell(logits), radius)[0]
+
+
+def decode_peaks(logits, k: int, radius: int = 1):
+  """Heatmap logits [..., h, w] -> the k strongest peaks as table xy [..., k, 2], strongest first:
+  each is refined within `radius` cells, then its neighbourhood is masked before the next. Objects
+  that look alike share one query, hence one heatmap; its peaks are their candidate places."""
+  out = []
+  for _ in range(k):
+    xy, near = _refine(logits, *_argmax_cell(logits), radius)
+    out.append(xy)
+    logits = jnp.where(near, -jnp.inf, logits)
+  return jnp.stack(out, -2)
+
+
+def assign_lookalikes(xy, peaks, shape, texture, ref_pos, valid) -> np.ndarray:
+  """Per-object decodes xy [N, Q, 2] with each group of G >= 2 valid objects of one shape and texture
+  replaced by its heatmap's G strongest peaks (peaks [N, Q, >=G, 2]), matched to the group's reference
+  positions (ref_pos [N, Q, 2]) at the least total distance. Nothing in an image tells such objects
+  apart (a sweep's particles), so asking the probe which is which would score the slot order, not
+  the image: a group is right when its objects stand where the reference has objects of that look."""
+  from scipy.optimize import linear_sum_assignment
+  out = np.array(xy, np.float64, copy=True)
+  shape, texture, valid = np.asarray(shape), np.asarray(texture), np.asarray(valid, bool)
+  for n in range(out.shape[0]):
+    idx = np.flatnonzero(valid[n])
+    if idx.size < 2:
+      continue
+    looks = np.stack([shape[n, idx], texture[n, idx]], 1)
+    _, group = np.unique(looks, axis=0, return_inverse=True)
+    for g in np.unique(group):
+      members = idx[group.reshape(-1) == g]
+      if members.size < 2:
+        continue
+      cand = np.asarray(peaks[n, members[0], :members.size], np.float64)
+      cost = np.linalg.norm(cand[:, None] - np.asarray(ref_pos[n, members], np.float64)[None], axis=-1)
+      rows, cols = linear_sum_assignment(cost)
+      out[n, members[cols]] = cand[rows]
+  return out
 
 
 def make_decode_fn(net: PositionProbe, params, top_index: int = 0, batch_size: int = 64):
-  """(images u8 [N, V, H, W, 3], shape/texture i32 [N, >=Kp]) -> decoded xy f64 [N, MAX_PICKABLE, 2]."""
+  """(images u8 [N, V, H, W, 3], shape/texture i32 [N, >=Kp][, ref_pos [N, >=Kp, >=2], valid bool
+  [N, >=Kp]]) -> decoded xy f64 [N, MAX_PICKABLE, 2]. Given the reference, look-alike valid objects
+  are matched to it as a group (assign_lookalikes); without it each query's own peak is its object's."""
   q = featlib.MAX_PICKABLE
-  apply = jax.jit(lambda im, sh, tx: decode_xy(net.apply({'params': params}, im[:, top_index], sh, tx)))
 
-  def decode(images, shape, texture):
-    pad = lambda a: featlib._pad_axis(np.asarray(a, np.int32)[:, :q], q, 1)
-    return featlib.batched_apply(apply, [np.asarray(images), pad(shape), pad(texture)],
-                                 batch_size).astype(np.float64)
+  def apply_fn(im, sh, tx):
+    logits = net.apply({'params': params}, im[:, top_index], sh, tx)
+    return jnp.concatenate([decode_xy(logits)[..., None, :], decode_peaks(logits, q)], -2)
+
+  apply = jax.jit(apply_fn)
+  pad = lambda a, value=0: featlib._pad_axis(np.asarray(a)[:, :q], q, 1, value)
+
+  def decode(images, shape, texture, ref_pos=None, valid=None):
+    sh, tx = pad(np.asarray(shape, np.int32)), pad(np.asarray(texture, np.int32))
+    out = featlib.batched_apply(apply, [np.asarray(images), sh, tx], batch_size).astype(np.float64)
+    xy, peaks = out[:, :, 0], out[:, :, 1:]
+    if ref_pos is None:
+      return xy
+    return assign_lookalikes(xy, peaks, sh, tx, pad(np.asarray(ref_pos, np.float64)[..., :2]),
+                             pad(np.asarray(valid, bool), False))
 
   return decode
 
@@ -130,7 +189,7 @@ def state_grounded_score(decode_fn, images, shape, texture, ref_pos, valid,
   q = featlib.MAX_PICKABLE
   ref = featlib._pad_axis(np.asarray(ref_pos, np.float64)[..., :2], q, 1)
   val = featlib._pad_axis(np.asarray(valid, bool), q, 1, False)
-  dec = decode_fn(images, shape, texture)
+  dec = decode_fn(images, shape, texture, ref_pos=ref, valid=val)
   match = subgoal_match(dec, ref, val, tol)
   err = position_errors(dec, ref, val)
   seen = err[np.isfinite(err)]
