@@ -1,5 +1,5 @@
 # Session 38: the released planner against session 34's on the two sweep tasks, side by side on the 2-core CPU, float32
-cd /work/main
+cd "$(git rev-parse --show-toplevel)" && mkdir -p logs_s38 runs/cpu_sweeps
 for p in rel:releases/gpu_h100 gate:runs/gate_rel; do
   n=${p%%:*}; dir=${p#*:}
   python3 -m experiments.evaluate --config=experiments/configs/eval.py:gpu --ckpt_dir $dir \
