@@ -143,9 +143,6 @@ def kept_nets(out_dir: str, nets, env_hash: str | None = None) -> dict:
     if name in nets:
       continue
     _, meta = val.load_frozen(out_dir, name, require_passed=False)   # raises if missing or tampered with
-    if not meta.get('validation', {}).get('passed', False):
-      print(f'[{name}] kept as it is in {out_dir}, FAILED validation (unusable until retrained with '
-            f'--nets {name}): {meta.get("validation")}', flush=True)
     if env_hash is not None and meta.get('env_config_hash') != env_hash:
       raise ValueError(f'{out_dir}/{name}.json was trained on env config {meta.get("env_config_hash")}, '
                        f'this run\'s data is {env_hash}: train all three nets (--nets all) or point --out '
@@ -337,9 +334,13 @@ def main(argv=None) -> int:
         ap.error(f'--{k} must be at least 1, got {v}')
       preset[k] = v
   try:   # before the rollouts, so a missing net fails in seconds; the env config is checked on the data
-    kept_nets(args.out, nets)
+    kept = kept_nets(args.out, nets)
   except (FileNotFoundError, ValueError) as e:
     ap.error(f'--nets {args.nets} keeps the other nets from --out {args.out}, which cannot: {e}')
+  for name, k in kept.items():
+    if not k['validation'].get('passed', False):
+      print(f'[{name}] kept as it is in {args.out}, FAILED validation (unusable until retrained with '
+            f'--nets {name}): {k["validation"]}', flush=True)
   t0 = time.time()
   if args.data:
     table, pairs, env_cfg = load_table(args.data.split(','))
