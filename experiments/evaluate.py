@@ -49,7 +49,7 @@ def main(argv):
                             'views': _VIEWS.value, 'batch': _BATCH.value, 'planner.steps': _STEPS.value,
                             'workdir': _CKPT.value, 'metric_nets': _METRIC_NETS.value})
   if _TASK.value:
-    c.tasks = evallib.parse_tasks(_TASK.value)
+    c.tasks = evallib.parse_tasks(_TASK.value, c.level)
   if _SEEDS.value:
     c.seeds = tuple(int(s) for s in _SEEDS.value.split(','))
   from experiments.configs import eval as eval_configs

@@ -41,7 +41,7 @@ def main(argv):
   cli.apply_plain_flags(c, {'episodes': _EPISODES.value, 'batch': _BATCH.value, 'planner.steps': _STEPS.value,
                             'workdir': _CKPT.value, 'metric_nets': _METRIC_NETS.value})
   if _TASK.value:
-    c.tasks = evallib.parse_tasks(_TASK.value)
+    c.tasks = evallib.parse_tasks(_TASK.value, c.level)
   # The method picks the planner too: susie loads the SuSIE-trained stage when the dir has one
   # (eval/__init__._ckpt_dir), not only S's tokens dropped from the CoTDiffusion planner.
   c.method = _METHOD.value

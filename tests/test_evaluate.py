@@ -313,6 +313,16 @@ def test_sweep_and_task_parsing():
   assert len(evallib.parse_tasks('all')) == 8
   with pytest.raises(ValueError):
     evallib.parse_tasks('nope')
+  # At L3-combo 'all' and a family mean what exists there (no sweeps); a named task stays, for the
+  # config's validation to refuse by name.
+  from envs.tabletop.tasks import registry
+  combo = registry.tasks_at_level('L3-combo')
+  assert 0 < len(combo) < 8
+  assert evallib.parse_tasks('all', 'L3-combo') == combo
+  assert evallib.parse_tasks('all', 'L2') == evallib.parse_tasks('all')
+  assert evallib.parse_tasks('sweep_without_touching', 'L3-combo') == ('sweep_without_touching',)
+  with pytest.raises(ValueError, match='no task that exists at L3-combo'):
+    evallib.parse_tasks('constraints', 'L3-combo')
 
 
 @pytest.fixture(scope='module')

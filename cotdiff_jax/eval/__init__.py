@@ -15,22 +15,29 @@ import os
 import numpy as np
 
 
-def parse_tasks(spec: str):
+def parse_tasks(spec: str, level: str | None = None):
   """'rearrange,same_shape' | 'family:reasoning' | 'reasoning' | 'all' -> task names. A task name wins
-  over the family of the same name ('rearrange' is the task; 'family:rearrange' both rearrange tasks)."""
+  over the family of the same name ('rearrange' is the task; 'family:rearrange' both rearrange tasks).
+  With a level, 'all' and a family mean their tasks that exist at that level (L3-combo has no sweeps),
+  so `--task all --level L3-combo` runs what there is; a task named outright is kept, and the config's
+  validation says it does not exist there."""
   from envs.tabletop import config as envcfg
+  from envs.tabletop.tasks import registry
+  at_level = set(registry.tasks_at_level(level)) if level else set(envcfg.TASKS)
   out = []
   for part in spec.split(','):
     part = part.strip()
     fam = part.removeprefix('family:')
     if part == 'all':
-      out += list(envcfg.TASKS)
+      out += [t for t in envcfg.TASKS if t in at_level]
     elif part in envcfg.TASKS:
       out.append(part)
     elif fam in envcfg.FAMILIES:
-      out += [t for t in envcfg.TASKS if envcfg.FAMILY_OF_TASK[t] == fam]
+      out += [t for t in envcfg.TASKS if envcfg.FAMILY_OF_TASK[t] == fam and t in at_level]
     else:
       raise ValueError(f'unknown task or family {part!r}; tasks: {envcfg.TASKS}, families: {envcfg.FAMILIES}')
+  if not out:
+    raise ValueError(f'--task {spec!r} names no task that exists at {level}: {sorted(at_level)}')
   return tuple(dict.fromkeys(out))
 
 
