@@ -98,6 +98,16 @@ def _version_sort_key(v) -> tuple:
     return (1,)
 
 
+def method_label(e: dict) -> str:
+  """The row's method as tables and figures name it. A SuSIE method run on a folder without a
+  SuSIE-trained stage evaluates the CoTDiffusion planner with S's inputs dropped (evaluate's fallback):
+  an inference-time ablation, which must not read as the paper's SuSIE row."""
+  planner = (e.get('models') or {}).get('planner') or {}
+  if e['method'] in ('susie', 'susie_subprompt') and planner.get('stage') == 'diffusion':
+    return f"cotdiff-noS ({e['method']} method on the CoTDiffusion planner)"
+  return e['method']
+
+
 def success_table(evals: list[dict], level: str) -> str:
   rows = [e for e in evals if e.get('level') == level]
   if not rows:
@@ -107,7 +117,7 @@ def success_table(evals: list[dict], level: str) -> str:
   lines = [head, '|' + '---|' * (head.count('|') - 1)]
   # Rows that would read alike (one method, both per-family or not, one benchmark: a wider baseline, an
   # ablation) are told apart by their file's name.
-  name = lambda e: f"{e['method']}{' (per-family models)' if e.get('per_family') else ''}"
+  name = lambda e: f"{method_label(e)}{' (per-family models)' if e.get('per_family') else ''}"
   same = collections.Counter((name(e), benchmark_of(e)) for e in rows)
   # Rows of one method on two benchmark versions are different rows (episodes differ), newest first.
   for e in sorted(rows, key=lambda e: (e['method'], _version_sort_key(benchmark_of(e)))):
@@ -402,19 +412,20 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
              'fraction of actions the env clipped; reach err = distance between where objects ended and '
              'where the subgoal shows them.', '', t, '']
   # Fig. 6: generalization bars (overall success per level, one colour per method).
-  methods = sorted({e['method'] for e in evals})
+  methods = sorted({method_label(e) for e in evals})
   vals = np.full((len(LEVELS), len(methods)), np.nan)
   bar_version = {}
-  rows_alike = collections.Counter((e.get('level'), e['method'], benchmark_of(e)) for e in evals)
+  rows_alike = collections.Counter((e.get('level'), method_label(e), benchmark_of(e)) for e in evals)
   # One bar per (level, method): the row of the newest benchmark version (oldest first, so it wins);
   # of several rows on that version, the last one given. The caption then names its file.
   for e in sorted(evals, key=lambda e: _version_sort_key(benchmark_of(e)), reverse=True):
     if e.get('level') in LEVELS:
-      vals[LEVELS.index(e['level']), methods.index(e['method'])] = e['summary']['families']['overall']['mean']
+      m = method_label(e)
+      vals[LEVELS.index(e['level']), methods.index(m)] = e['summary']['families']['overall']['mean']
       which = benchmark_of(e)
-      if rows_alike[(e['level'], e['method'], which)] > 1 and e.get('_file'):
+      if rows_alike[(e['level'], m, which)] > 1 and e.get('_file'):
         which += f" ({os.path.splitext(os.path.basename(e['_file']))[0]})"
-      bar_version[(e['level'], e['method'])] = which
+      bar_version[(e['level'], m)] = which
   if np.isfinite(vals).any():
     p = os.path.join(fig_dir, 'fig6_generalization.png')
     render.write_png(p, bar_figure(list(LEVELS), methods, vals))

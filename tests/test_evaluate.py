@@ -697,6 +697,18 @@ def test_report_names_rows_that_would_read_alike_by_their_file():
   assert sorted(labels) == ['| oracle_subgoal', '| oracle_subgoal: narrow', '| oracle_subgoal: wide']
 
 
+def test_report_names_susie_on_a_cotdiff_planner_an_ablation_not_the_susie_row():
+  from experiments import report
+  doc = lambda stage: dict(_eval_doc([_merge_outcome('rearrange', 0, 3)], method='susie'),
+                           models={'planner': {'stage': stage, 'release_sha256': 'x', 'step': 1}})
+  ablation, trained = doc('diffusion'), doc('susie')
+  assert report.method_label(trained) == 'susie'
+  assert report.method_label(ablation).startswith('cotdiff-noS')
+  labels = sorted(l.split(' | ')[0] for l in report.success_table([ablation, trained], 'L1').splitlines()[2:]
+                  if '(paper)' not in l)
+  assert labels == ['| cotdiff-noS (susie method on the CoTDiffusion planner)', '| susie']
+
+
 def test_merge_evals_per_family_rows_name_each_familys_weights_and_refuse_two_for_one_family():
   from cotdiff_jax.eval import tables
   from experiments import merge_evals, report
