@@ -422,6 +422,18 @@ def test_init_from_grows_released_weights_into_both_concats(tmp_path):
   d_cfg = T.resolve(d)
   with pytest.raises(ValueError, match='model_config.unet.base'):
     loop.load_init_from(d, params, loop.stage_meta(d, 'diffusion', d_cfg, d.per_device_batch))
+  # A SuSIE-style run from these CoTDiffusion weights: refused, naming the variant, unless
+  # init_from_other_variant lets it; then the notes (and so the manifest) say what the weights were.
+  su = tiny(tmp_path / 'su')
+  su.init_from, su.model.unet.start_concat = str(tmp_path / 'rel'), True
+  _, su_cfg = T.pipeline_stage(su, 'susie')
+  su_meta = loop.stage_meta(su_cfg, 'diffusion', T.resolve(su_cfg), su.per_device_batch)
+  with pytest.raises(ValueError, match='diffusion.variant'):
+    loop.load_init_from(su_cfg, grown, su_meta)
+  su_cfg.init_from_other_variant = True
+  same, su_notes = loop.load_init_from(su_cfg, grown, su_meta)
+  assert su_notes['init_from_variant'] == 'cotdiff' and su_notes['init_from_grown'] == ['scene_concat', 'start_concat']
+  assert 'init_from_variant' not in notes
 
 
 def test_a_run_on_datasets_records_their_tasks(tmp_path):

@@ -94,7 +94,7 @@ def _provenance(tree, directory, meta) -> dict:
     return {'source': 'fresh', 'params': _count(tree)}
   keep = ('stage', 'step', 'git_commit', 'env_config_hash', 'saved_at', 'tasks', 'global_batch',
           'policy_head', 'release_sha256', 'release_dtype', 'steps_before', 'examples_before', 'init_from',
-          'init_from_benchmark_version', 'init_from_grown')
+          'init_from_benchmark_version', 'init_from_grown', 'init_from_variant')
   out = {'source': os.path.abspath(directory), 'params': _count(tree)}
   out.update({k: meta.get(k) for k in keep if k in meta})
   if (meta.get('env_config') or {}).get('version'):

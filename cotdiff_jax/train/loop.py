@@ -81,6 +81,32 @@ def resolve_stage1_dir(c) -> str | None:
 INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config', 'policy_head', 'train_config.diffusion.variant')
 
 
+VARIANT_FIELD = 'train_config.diffusion.variant'
+
+
+def init_from_fields(c) -> tuple:
+  """INIT_FROM_FIELDS, less the stage-2 variant when c.init_from_other_variant lets a SuSIE-style run
+  start from a CoTDiffusion planner (or back): the same tree, trained on without (or with) S's inputs."""
+  if c.get('init_from_other_variant'):
+    return tuple(f for f in INIT_FROM_FIELDS if f != VARIANT_FIELD)
+  return INIT_FROM_FIELDS
+
+
+def _without_variant_settings(meta: dict, c) -> dict:
+  """meta without the model field a stage-2 variant sets (the SuSIE ones drop 'align' in every
+  training example: diffusion.cond_dropout), where init_from_other_variant lets the variant change."""
+  if not c.get('init_from_other_variant'):
+    return meta
+  model = dict(meta.get('model_config') or {})
+  if isinstance(model.get('diffusion'), dict):
+    model['diffusion'] = {k: v for k, v in model['diffusion'].items() if k != 'cond_dropout'}
+  return dict(meta, model_config=model)
+
+
+def _variant_of(meta: dict) -> str | None:
+  return ((meta.get('train_config') or {}).get('diffusion') or {}).get('variant')
+
+
 def _env_without_version(meta: dict) -> dict:
   env = dict(meta.get('env_config') or {})
   env.pop('version', None)
@@ -115,8 +141,8 @@ def load_init_from(c, params, meta: dict):
   switches = grow.grown_switches(old.get('model_config') or {}, want.get('model_config') or {})
   old_cmp = dict(old, model_config=grow.without_grown(old.get('model_config') or {}, switches))
   want_cmp = dict(want, model_config=grow.without_grown(want.get('model_config') or {}, switches))
-  checkpoint.check_compatible(_without_free_model_fields(_env_without_version(old_cmp)),
-                              _without_free_model_fields(_env_without_version(want_cmp)), INIT_FROM_FIELDS)
+  free = lambda m: _without_variant_settings(_without_free_model_fields(_env_without_version(m)), c)
+  checkpoint.check_compatible(free(old_cmp), free(want_cmp), init_from_fields(c))
   if switches:
     params = jax.tree.map(jnp.asarray, grow.grow_params(params, loaded, want['model_config'], switches))
   else:
@@ -140,6 +166,8 @@ def load_init_from(c, params, meta: dict):
     target = lambda m: policy.push_target_of((m.get('model_config') or {}).get(head) or {})
     if target(old) != target(want):
       notes['init_from_push_target'] = target(old)
+  if _variant_of(old) != _variant_of(want):   # only reachable with init_from_other_variant
+    notes['init_from_variant'] = _variant_of(old)
   old_version = (old.get('env_config') or {}).get('version')
   if old_version != (want.get('env_config') or {}).get('version'):
     notes['init_from_benchmark_version'] = old_version
@@ -218,7 +246,8 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
     state, old_meta = checkpoint.restore_latest(mgr, state)
     checkpoint.check_compatible(old_meta, meta, RESUME_FIELDS)
     for k in ('stage1_ckpt', 'stage1_step', 'init_from', 'init_from_step', 'init_from_sha256', 'steps_before',
-              'examples_before', 'init_from_benchmark_version', 'init_from_grown', 'stage1_over_init_from'):
+              'examples_before', 'init_from_benchmark_version', 'init_from_grown', 'init_from_variant',
+              'stage1_over_init_from'):
       if k in old_meta:
         meta[k] = old_meta[k]
   elif resume:

@@ -61,7 +61,8 @@ MANIFEST_FROM_META = {
     'devices': 'devices', 'steps_before': 'steps_before', 'examples_before': 'examples_before',
     'init_from': 'init_from', 'software': 'software', 'stage1_ckpt': 'stage1_ckpt',
     'stage1_over_init_from': 'stage1_over_init_from',
-    'init_from_benchmark_version': 'init_from_benchmark_version', 'init_from_grown': 'init_from_grown'}
+    'init_from_benchmark_version': 'init_from_benchmark_version', 'init_from_grown': 'init_from_grown',
+    'init_from_variant': 'init_from_variant'}
 
 
 def examples_seen_by(meta: dict) -> int | None:

@@ -39,6 +39,9 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # run: continued training with a fresh optimizer and schedule. Its steps are recorded as steps_before.
   # Give the run another data.seed, or it replays the episodes the weights were trained on.
   c.init_from = ''
+  # Let init_from's weights come from another stage-2 variant (a SuSIE-style run started from a
+  # CoTDiffusion planner): the tree is the same, and the manifest records the weights' variant.
+  c.init_from_other_variant = False
   c.model = model_configs.model_config(preset)
   c.env = envcfg.env_config('rearrange', 'L1')
   c.env.height, c.env.width = c.model.height, c.model.width
@@ -207,6 +210,8 @@ def validate(c, stage: str | None = None) -> None:
   optim.validate_optim_config(c.optim)
   if c.init_from and not os.path.isdir(c.init_from):
     bad('init_from', c.init_from, "'' or an existing checkpoint / release directory")
+  if c.get('init_from_other_variant') and not c.init_from:
+    bad('init_from_other_variant', True, 'False unless init_from names the weights to start from')
   if c.ckpt.keep < 1:
     bad('ckpt.keep', c.ckpt.keep, '>= 1')
   if c.ckpt.every < 1:
