@@ -24,7 +24,6 @@ import glob
 import json
 import os
 import sys
-import warnings
 
 import numpy as np
 
@@ -167,7 +166,7 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
   """Per (method, family, level): FID / KID of subgoals against the oracle's, the state-grounded score;
   and per method and level the per-step normalized instruction-following curve (levels are never pooled:
   an L3 episode's subgoals are not L1's)."""
-  from cotdiff_jax.metrics import fid as fidlib
+  from cotdiff_jax.metrics import fid as fidlib, instruction as instrlib
   from envs.tabletop import config as envcfg
   gen, ref, ground, curves = {}, {}, {}, {}
   gt_done = set()
@@ -182,8 +181,8 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
       # The same scores of the oracle's own keyframes: the probe's and the contrastive model's ceiling
       # on these episodes, without which a planner's numbers cannot be read.
       gt_done.add((task, level, seed))
-      _score_chain(GT_ROW, grp, gt, gt, nets, ground, curves)
-    _score_chain(method, grp, a, gt, nets, ground, curves)
+      _score_chain(GT_ROW, grp, gt, gt, nets, ground, curves, task)
+    _score_chain(method, grp, a, gt, nets, ground, curves, task)
     v = a['valid'].astype(bool)
     key = (method, grp)
     gen.setdefault(key, []).append(a['subgoals'][v])
@@ -196,26 +195,35 @@ def image_metrics(recs: dict, nets: dict) -> tuple[list[dict], dict]:
       continue
     f = (fidlib.fid_and_kid(nets['feature_fn'](g), nets['feature_fn'](r)) if nets.get('feature_fn') is not None
          else dict(no_fid, n_generated=len(g), n_reference=len(r)))
-    m = np.concatenate(ground[key]) if key in ground else np.zeros(0, bool)
+    m, o = _pooled(ground.get(key, []))
     rows.append(dict(method=key[0], family=key[1][0], level=key[1][1], fid=f['fid'], n_gen=f['n_generated'], n_ref=f['n_reference'],
                      kid=f['kid'], kid_std=f['kid_std'], kid_subset=f['kid_subset'],
-                     grounded=float(m.mean()) if m.size else float('nan'), grounded_n=int(m.size)))
+                     **_grounded_fields(m, o)))
   for (method, (fam, level)), parts in sorted(ground.items()):
     if method == GT_ROW:
-      m = np.concatenate(parts)
-      rows.append(dict(method=GT_ROW, family=fam, level=level, grounded=float(m.mean()) if m.size else float('nan'),
-                       grounded_n=int(m.size)))
+      rows.append(dict(method=GT_ROW, family=fam, level=level, **_grounded_fields(*_pooled(parts))))
   mean_curves = {}
   for method, parts in curves.items():
-    width = max(p.shape[1] for p in parts)
-    stack = np.concatenate([np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=np.nan) for p in parts])
-    with warnings.catch_warnings():
-      warnings.simplefilter('ignore')
-      mean_curves[method] = dict(mean=np.nanmean(stack, 0), count=np.isfinite(stack).sum(0))
+    width = max(s.shape[1] for s, _ in parts)
+    score = np.concatenate([np.pad(s, ((0, 0), (0, width - s.shape[1])), constant_values=np.nan) for s, _ in parts])
+    gt = np.concatenate([g for _, g in parts])
+    mean_curves[method] = dict(mean=instrlib.ratio_of_mean_scores(score, gt), count=np.isfinite(score).sum(0))
   return rows, mean_curves
 
 
 GT_ROW = 'oracle keyframes (reference)'
+
+
+def _pooled(parts) -> tuple[np.ndarray, np.ndarray]:
+  """(subgoal matches, object hits) of _score_chain's (matched, object_hits) pairs, concatenated."""
+  if not parts:
+    return np.zeros(0, bool), np.zeros(0, bool)
+  return np.concatenate([m for m, _ in parts]), np.concatenate([o for _, o in parts])
+
+
+def _grounded_fields(matched, hits) -> dict:
+  mean = lambda a: float(a.mean()) if a.size else float('nan')
+  return dict(grounded=mean(matched), grounded_n=int(matched.size), objects=mean(hits), objects_n=int(hits.size))
 
 
 def on_oracle_path(chain: dict, gt: dict, tol_m: float | None = None) -> np.ndarray:
@@ -229,11 +237,12 @@ def on_oracle_path(chain: dict, gt: dict, tol_m: float | None = None) -> np.ndar
   return np.all((dist <= tol_m) | ~chain['active'][:, None, :kp].astype(bool), axis=-1)
 
 
-def _score_chain(name, grp, chain, gt, nets, ground, curves) -> None:
+def _score_chain(name, grp, chain, gt, nets, ground, curves, task) -> None:
   """State-grounded matches and instruction-following ratios of one record's subgoals (`chain`, which
   also holds the episodes' prompts) against the oracle's positions and final observation in the same
   episodes (`gt`), appended to ground[(name, grp)] and the curve of name (and level)."""
   from cotdiff_jax.metrics import instruction as instrlib, probe as probelib
+  from envs.tabletop import config as envcfg
   v = chain['valid'].astype(bool)
   # State-grounded: subgoal t of episode e against the oracle's position after step t, same episode,
   # only where both runs stood in the same state before step t.
@@ -244,27 +253,30 @@ def _score_chain(name, grp, chain, gt, nets, ground, curves) -> None:
     res = probelib.state_grounded_score(nets['decode_fn'], chain['subgoals'][e_idx, t_idx],
                                         chain['shape'][e_idx], chain['texture'][e_idx],
                                         gt['obj_pos'][e_idx, t_idx + 1], gt['active'][e_idx][:, :kp])
-    ground.setdefault((name, grp), []).append(res['matched'])
+    ground.setdefault((name, grp), []).append((res['matched'], res['object_hits']))
   ok = gt['success'].astype(bool)
-  if ok.any() and nets.get('score_fn') is not None:
+  # A task that ends where it started has a final frame like x_0: it cannot normalize the curve.
+  if ok.any() and nets.get('score_fn') is not None and task not in envcfg.ENDS_AT_START:
     last = gt['steps'][ok].astype(int)
     final = gt['observations'][ok][np.arange(ok.sum()), last]
     prompt = {k: chain[k][ok] for k in ('prompt_tokens', 'prompt_img_ref', 'prompt_mask', 'bank_images', 'bank_mask')}
     prompt['valid'] = v[ok]
     r = instrlib.normalized_scores(nets['score_fn'], chain['subgoals'][ok], final, prompt)
-    curves.setdefault(name if grp[1] == 'L1' else f'{name} {grp[1]}', []).append(r['ratio'])
+    curves.setdefault(name if grp[1] == 'L1' else f'{name} {grp[1]}', []).append((r['score'], r['gt_score']))
 
 
 def fidelity_table(rows: list[dict], nets: dict) -> str:
   from cotdiff_jax.metrics import fid as fidlib
   if not rows:
     return '_No generated subgoals with matching oracle_subgoal records: nothing to compare._'
-  lines = ['| method | family | level | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) |',
-           '|---|---|---|---|---|---|---|']
+  lines = ['| method | family | level | FID | KID (± std over subsets) | n generated / n reference | state-grounded score (n) '
+           '| objects placed (n) |', '|---|---|---|---|---|---|---|---|']
   no_probe = nets.get('decode_fn') is None
+  objects = lambda r: f"{_fmt_float(r['objects'])} ({r['objects_n']})" if not no_probe else 'n/a'
   for r in rows:
     if r['method'] == GT_ROW:   # the probe's own accuracy on the oracle's keyframes; no FID against itself
-      lines.append(f"| {r['method']} | {r['family']} | {r['level']} | - | - | - | {_fmt_float(r['grounded'])} ({r['grounded_n']}) |")
+      lines.append(f"| {r['method']} | {r['family']} | {r['level']} | - | - | - | {_fmt_float(r['grounded'])} "
+                   f"({r['grounded_n']}) | {objects(r)} |")
       continue
     if nets.get('feature_fn') is None:
       fid, kid = 'n/a (no validated feature net)', 'n/a'
@@ -272,7 +284,8 @@ def fidelity_table(rows: list[dict], nets: dict) -> str:
       fid = f"{r['fid']:.3f}"
       kid = fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_gen'], r['n_ref'])
     grounded = 'n/a (no validated probe)' if no_probe else f"{_fmt_float(r['grounded'])} ({r['grounded_n']})"
-    lines.append(f"| {r['method']} | {r['family']} | {r['level']} | {fid} | {kid} | {r['n_gen']} / {r['n_ref']} | {grounded} |")
+    lines.append(f"| {r['method']} | {r['family']} | {r['level']} | {fid} | {kid} | {r['n_gen']} / {r['n_ref']} | {grounded} "
+                 f"| {objects(r)} |")
   return '\n'.join(lines)
 
 
@@ -456,17 +469,24 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
            f"State-grounded score: fraction of subgoals whose every object the {nets['names']['probe']} reads "
            'within 0.05 m of where the oracle has it after the same step, counted only at steps the '
            "method's run took from the oracle run's state (every object within 0.05 m of it; after a "
-           "divergence the oracle's next keyframe belongs to another scene)"
+           "divergence the oracle's next keyframe belongs to another scene); objects placed: the same per "
+           "object, over every valid object of those subgoals"
            f"{'' if nets.get('decode_fn') is not None else ' (not measured: the probe did not load, below)'}.", '', fidelity_table(rows, nets), '',
            'Metric nets (frozen):', '', checksum_lines(nets), '']
     if curves:
+      from envs.tabletop import config as envcfg
       p = os.path.join(fig_dir, 'fig5_instruction_following.png')
       names = sorted(curves)
       render.write_png(p, line_figure([curves[n]['mean'] for n in names]))
       legend = ', '.join(f'{n}: RGB{tuple(int(c) for c in PALETTE[i % len(PALETTE)])}' for i, n in enumerate(names))
       md += ['## Instruction following per generation step (Fig. 5)', '', f'![instruction following]({rel(p)})', '',
-             f"score(subgoal t, prompt) / score(ground-truth final goal image, prompt) with the "
-             f"**{nets['names']['contrastive']}**; grey dashes = 1 (the goal's own score); y from 0 to 1.2. {legend}.", '',
+             f"mean score(subgoal t, prompt) / mean score(ground-truth final goal image, prompt) over the "
+             f"episodes with a step t, with the **{nets['names']['contrastive']}**; grey dashes = 1 (the "
+             f"goal's own score); y from 0 to 1.2. {legend}. A ratio of means, not a mean of per-episode "
+             f"ratios: the model's cosine score of a final image comes near 0 in some episodes, and their "
+             f"ratios would dominate. Episodes of the oracle-subgoal run that succeeded, tasks that end where "
+             f"they started left out ({', '.join(envcfg.ENDS_AT_START)}: their final frame shows x_0's "
+             f"layout).", '',
              '| method | ' + ' | '.join(f'step {i + 1}' for i in range(max(len(c['mean']) for c in curves.values()))) + ' |',
              '|---|' + '---|' * max(len(c['mean']) for c in curves.values())]
       for n in names:

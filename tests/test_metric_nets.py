@@ -230,6 +230,17 @@ def test_normalized_instruction_score_rises_to_one_along_the_gt_chain(frozen):
   assert res['ratio'].shape == (8, N + 1)
   np.testing.assert_allclose(res['mean'][-1], 1.0, atol=1e-5)
   assert res['mean'][0] < res['mean'][-1] - 0.2
+  np.testing.assert_allclose(res['ratio_of_means'][-1], 1.0, atol=1e-5)
+  assert res['ratio_of_means'][0] < res['ratio_of_means'][-1] - 0.2
+
+
+def test_ratio_of_mean_scores_is_robust_to_a_final_image_scored_near_zero():
+  # Episode 1 has one step, and its final image scores 0.002: its own ratio at step 1 is 100.
+  score = np.array([[0.2, 0.5], [0.2, np.nan]])
+  gt = np.array([0.5, 0.002])
+  np.testing.assert_allclose(instrlib.ratio_of_mean_scores(score, gt), [0.4 / 0.502, 1.0])
+  assert np.nanmean(score / gt[:, None], 0)[0] > 50     # what a mean of ratios would plot
+  assert np.isnan(instrlib.ratio_of_mean_scores(np.full((2, 1), np.nan), gt)).all()
 
 
 def test_params_checksum_is_order_independent_and_sensitive():
@@ -340,7 +351,7 @@ def test_report_with_a_net_that_did_not_pass_gives_the_other_metrics_and_names_i
                       '--out', md, '--fig_dir', str(tmp_path / 'img')]) == 0
   text = open(md).read()
   row = [l for l in text.splitlines() if l.startswith('| cotdiff | rearrange | L1 |')]
-  assert len(row) == 1 and row[0].endswith('| n/a (no validated probe) |') and 'n/a (no validated feature' not in row[0]
+  assert len(row) == 1 and row[0].endswith('| n/a (no validated probe) | n/a |') and 'n/a (no validated feature' not in row[0]
   assert not any(l.startswith(f'| {report.GT_ROW} | rearrange |') for l in text.splitlines())   # no probe row
   assert '**not used** (so no state-grounded score and reach error)' in text
   assert summary['nets']['contrastive']['sha256'][:16] in text and summary['nets']['probe']['sha256'][:16] not in text
@@ -394,3 +405,7 @@ def test_state_grounded_score_counts_only_steps_taken_from_the_oracle_runs_state
     row, = [r for r in rows if r['method'] == 'cotdiff']
     ref, = [r for r in rows if r['method'] == report.GT_ROW]
     assert row['grounded_n'] == n and ref['grounded_n'] == 6 * N   # the reference row keeps every step
+    # Objects placed counts every valid object of the same subgoals: at least one per subgoal.
+    assert row['objects_n'] >= row['grounded_n'] and 0.0 <= row['objects'] <= 1.0
+    if row['grounded'] == 1.0:
+      assert row['objects'] == 1.0

@@ -186,7 +186,10 @@ def normalized_scores(score_fn, generated, final_gt, prompt: dict, eps: float = 
   generated u8 [E, N, V, H, W, 3] (subgoal i of each episode), final_gt u8 [E, V, H, W, 3], prompt:
   prompt_tokens/prompt_img_ref/prompt_mask/bank_images/bank_mask with leading E; an optional
   `valid` bool [E, N] marks generated steps that exist. Returns per-episode-step ratios [E, N] (NaN
-  where invalid or the ground truth scores 0) and the mean / std / count per step.
+  where invalid or the ground truth scores 0), their mean / std / count per step, the raw scores
+  (`score` [E, N], NaN where not counted; `gt_score` [E]) and per step the ratio of the mean scores
+  (`ratio_of_means`): the curve to plot, since a cosine score of the final image can come near 0 in a
+  single episode and then that episode's ratio dominates a mean of ratios.
   """
   gen = np.asarray(generated)
   e, n = gen.shape[:2]
@@ -201,4 +204,17 @@ def normalized_scores(score_fn, generated, final_gt, prompt: dict, eps: float = 
   with np.errstate(invalid='ignore'):
     mean = np.where(count > 0, np.nansum(ratio, 0) / np.maximum(count, 1), np.nan)
     std = np.array([np.nanstd(ratio[:, i]) if count[i] else np.nan for i in range(n)])
-  return dict(ratio=ratio, mean=mean, std=std, count=count, gt_score=s_gt)
+  score = np.where(ok, s_gen, np.nan)
+  return dict(ratio=ratio, mean=mean, std=std, count=count, gt_score=s_gt, score=score,
+              ratio_of_means=ratio_of_mean_scores(score, s_gt))
+
+
+def ratio_of_mean_scores(score, gt_score) -> np.ndarray:
+  """f [N]: per step, the summed scores of the counted subgoals (score [E, N], NaN = not counted)
+  over the summed final-image scores (gt_score [E]) of the same episodes; NaN where none counts."""
+  score = np.asarray(score, np.float64)
+  counted = np.isfinite(score)
+  num = np.where(counted, score, 0.0).sum(0)
+  den = np.where(counted, np.asarray(gt_score, np.float64)[:, None], 0.0).sum(0)
+  with np.errstate(invalid='ignore', divide='ignore'):
+    return np.where(counted.any(0) & (den > 0), num / np.where(den > 0, den, 1.0), np.nan)

@@ -195,4 +195,5 @@ def state_grounded_score(decode_fn, images, shape, texture, ref_pos, valid,
   seen = err[np.isfinite(err)]
   return dict(score=float(match.mean()), n=int(match.size), tol=tol,
               object_accuracy=float(np.mean(seen <= tol)) if seen.size else float('nan'),
-              mean_error=float(seen.mean()) if seen.size else float('nan'), matched=match)
+              mean_error=float(seen.mean()) if seen.size else float('nan'), matched=match,
+              object_hits=seen <= tol)

@@ -24,6 +24,9 @@ FAMILY_OF_TASK = {
     'sweep_without_touching': 'constraints',
 }
 TASKS = tuple(FAMILY_OF_TASK)
+# Tasks whose goal state is their start state (the objects moved go back where they were): the final
+# frame shows what x_0 shows, so no image score of the final frame can measure progress towards the goal.
+ENDS_AT_START = ('rearrange_then_restore', 'pick_in_order_then_restore')
 FAMILIES = ('rearrange', 'reasoning', 'constraints')
 VIEWS = ('top', 'front')
 
