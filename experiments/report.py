@@ -484,9 +484,9 @@ def build_report(evals: list[dict], recs: dict, nets: dict | None, fig_dir: str,
              f"episodes with a step t, with the **{nets['names']['contrastive']}**; grey dashes = 1 (the "
              f"goal's own score); y from 0 to 1.2. {legend}. A ratio of means, not a mean of per-episode "
              f"ratios: the model's cosine score of a final image comes near 0 in some episodes, and their "
-             f"ratios would dominate. Episodes of the oracle-subgoal run that succeeded, tasks that end where "
-             f"they started left out ({', '.join(envcfg.ENDS_AT_START)}: their final frame shows x_0's "
-             f"layout).", '',
+             f"ratios would dominate. Only episodes the oracle-subgoal run solved (its last frame is the goal "
+             f"image); tasks that end where they started are left out ({', '.join(envcfg.ENDS_AT_START)}: "
+             f"their final frame shows x_0's layout).", '',
              '| method | ' + ' | '.join(f'step {i + 1}' for i in range(max(len(c['mean']) for c in curves.values()))) + ' |',
              '|---|' + '---|' * max(len(c['mean']) for c in curves.values())]
       for n in names:
