@@ -193,7 +193,8 @@ def state_grounded_score(decode_fn, images, shape, texture, ref_pos, valid,
   match = subgoal_match(dec, ref, val, tol)
   err = position_errors(dec, ref, val)
   seen = err[np.isfinite(err)]
+  hits = seen <= tol
   return dict(score=float(match.mean()), n=int(match.size), tol=tol,
-              object_accuracy=float(np.mean(seen <= tol)) if seen.size else float('nan'),
+              object_accuracy=float(hits.mean()) if seen.size else float('nan'),
               mean_error=float(seen.mean()) if seen.size else float('nan'), matched=match,
-              object_hits=seen <= tol)
+              object_hits=hits)

@@ -78,10 +78,8 @@ def resolve_stage1_dir(c) -> str | None:
 # config is compared without its benchmark version: weights trained on an older version may go on
 # training on the current one (the notes record the version they came from); the model config without
 # the fields of _without_free_model_fields.
-INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config', 'policy_head', 'train_config.diffusion.variant')
-
-
 VARIANT_FIELD = 'train_config.diffusion.variant'
+INIT_FROM_FIELDS = ('stage', 'model_config', 'env_config', 'policy_head', VARIANT_FIELD)
 
 
 def init_from_fields(c) -> tuple:
@@ -90,17 +88,6 @@ def init_from_fields(c) -> tuple:
   if c.get('init_from_other_variant'):
     return tuple(f for f in INIT_FROM_FIELDS if f != VARIANT_FIELD)
   return INIT_FROM_FIELDS
-
-
-def _without_variant_settings(meta: dict, c) -> dict:
-  """meta without the model field a stage-2 variant sets (the SuSIE ones drop 'align' in every
-  training example: diffusion.cond_dropout), where init_from_other_variant lets the variant change."""
-  if not c.get('init_from_other_variant'):
-    return meta
-  model = dict(meta.get('model_config') or {})
-  if isinstance(model.get('diffusion'), dict):
-    model['diffusion'] = {k: v for k, v in model['diffusion'].items() if k != 'cond_dropout'}
-  return dict(meta, model_config=model)
 
 
 def _variant_of(meta: dict) -> str | None:
@@ -113,11 +100,13 @@ def _env_without_version(meta: dict) -> dict:
   return dict(meta, env_config=env)
 
 
-def _without_free_model_fields(meta: dict) -> dict:
+def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
   """meta without the model fields a continued run may change, since the weights' shapes do not depend
   on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU) and the heads' push_target (what
   the push targets mean: a spatula-frame release may go on with block-frame targets) and
-  unet.start_concat_words (which episodes show E x_0: a gate on an input, not a parameter). Keys added
+  unet.start_concat_words (which episodes show E x_0: a gate on an input, not a parameter); with
+  other_variant (init_from_other_variant) also diffusion.cond_dropout, which the stage-2 variant sets
+  (the SuSIE ones drop 'align' in every example). Keys added
   since the weights were saved are filled in with what their absence means (models.ABSENT_MEANS)."""
   model = models_lib.fill_absent(meta.get('model_config') or {})
   model.pop('dtype', None)
@@ -126,6 +115,8 @@ def _without_free_model_fields(meta: dict) -> dict:
   for head in ('policy', 'abstract'):
     if isinstance(model.get(head), dict):
       model[head].pop('push_target', None)
+  if other_variant and isinstance(model.get('diffusion'), dict):
+    model['diffusion'].pop('cond_dropout', None)
   return dict(meta, model_config=model)
 
 
@@ -141,7 +132,8 @@ def load_init_from(c, params, meta: dict):
   switches = grow.grown_switches(old.get('model_config') or {}, want.get('model_config') or {})
   old_cmp = dict(old, model_config=grow.without_grown(old.get('model_config') or {}, switches))
   want_cmp = dict(want, model_config=grow.without_grown(want.get('model_config') or {}, switches))
-  free = lambda m: _without_variant_settings(_without_free_model_fields(_env_without_version(m)), c)
+  other = bool(c.get('init_from_other_variant'))
+  free = lambda m: _without_free_model_fields(_env_without_version(m), other)
   checkpoint.check_compatible(free(old_cmp), free(want_cmp), init_from_fields(c))
   if switches:
     params = jax.tree.map(jnp.asarray, grow.grow_params(params, loaded, want['model_config'], switches))
