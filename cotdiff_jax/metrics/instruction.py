@@ -216,5 +216,5 @@ def ratio_of_mean_scores(score, gt_score) -> np.ndarray:
   counted = np.isfinite(score)
   num = np.where(counted, score, 0.0).sum(0)
   den = np.where(counted, np.asarray(gt_score, np.float64)[:, None], 0.0).sum(0)
-  with np.errstate(invalid='ignore', divide='ignore'):
-    return np.where(counted.any(0) & (den > 0), num / np.where(den > 0, den, 1.0), np.nan)
+  # A step no episode counts has den 0, so den > 0 alone marks the steps with a ratio.
+  return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
