@@ -2,7 +2,9 @@
 # by side from the released planner on data seed 4, 2000 steps each, each chained to its L1 evaluation.
 # gpu_cot4 goes on as CoTDiffusion; gpu_susie as the SuSIE-style variant (init_from_other_variant).
 # Training resumes if a call cut it; each evaluation resumes its partial file (--resume).
-# usage: COTDIFF_GIT_COMMIT=<sha> bash docs/results_data/h100_2026-12-23_s40/call.sh SECONDS
+# usage: COTDIFF_GIT_COMMIT=<sha> [RUNS=susie] bash docs/results_data/h100_2026-12-23_s40/call.sh SECONDS
+# RUNS (default 'cot4 susie') picks the runs: with device time for two calls only, RUNS=susie trains the
+# SuSIE-style row alone (about twice the steps/s of two side by side) and leaves its evaluation the GPU.
 CALL=${1:-575}; source experiments/device/setup.sh
 B="--config.model.abstract.spatial=True --config.model.unet.scene_concat=True --config.init_from=releases/gpu_h100/diffusion \
   --config.data.seed=4 --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',)"
@@ -13,6 +15,7 @@ one() {  # name, stage, extra train flags, eval method
   [ -d runs/gpu_$1_release/$2 ] && MEMFRAC=0.4 PACK_CACHE=0 REL=runs/gpu_$1_release TAG=$1_ TASKS=$TL \
     bash experiments/device/gpu_eval.sh $L 100 $4
 }
-one cot4 diffusion "" cotdiff > $OUT/cot4.txt 2>&1 &
-one susie susie "--config.init_from_other_variant=True" susie > $OUT/susie.txt 2>&1 &
+RUNS=${RUNS:-"cot4 susie"}
+[[ " $RUNS " == *" cot4 "* ]] && { one cot4 diffusion "" cotdiff > $OUT/cot4.txt 2>&1 & }
+[[ " $RUNS " == *" susie "* ]] && { one susie susie "--config.init_from_other_variant=True" susie > $OUT/susie.txt 2>&1 & }
 wait; nvidia-smi --query-gpu=name --format=csv,noheader; python3 -c "import jax; print(jax.__version__)"
