@@ -28,16 +28,16 @@ def cells(frames):
 
 
 def main():
-  rows = None
+  chain, rows = None, []
   for name, ckpt in PLANNERS:
     c = cli.diagnostic_config(eval_configs.get_config('tiny'), 'rearrange', BATCH, ckpt)
     models, params, _ = cli.load_trained(c, ('planner',))
-    chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, 'rearrange', c.level), 'rearrange', 'eval', 0)
-    if rows is None:
+    if chain is None:   # the four planners share one env config (the same data), so one set of rollouts
+      chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, 'rearrange', c.level), 'rearrange', 'eval', 0)
       frames = np.asarray(chain['frames'])
       rows = [cells(frames[:SHOW, 0]), cells(frames[:SHOW, 1])]
-    gen = chainlib.make_generator(models, evallib.settings_from_config(c))(params['planner'], chain, chainlib.sampler_keys(0, 0, BATCH),
-                                          'autoregressive')
+    generate = chainlib.make_generator(models, evallib.settings_from_config(c))
+    gen = generate(params['planner'], chain, chainlib.sampler_keys(0, 0, BATCH), 'autoregressive')
     rows.append(cells(np.asarray(gen)[:SHOW, 0]))
     print(f'{name}: {ckpt}')
   img = np.concatenate(rows, 0).repeat(SCALE, 0).repeat(SCALE, 1)
