@@ -10,7 +10,12 @@ the oracle's keyframes of the same eval episodes, per task family, teacher-force
 Features: the benchmark-trained feature net of `experiments.train_metric_nets` (--metric_nets), or
 Inception-v3 when --inception names a weights file (.npz, see cotdiff_jax/metrics/features.py); every
 output names which. --method susie drops the alignment tokens (the SuSIE-style rows). Sample counts are
-printed and written beside every figure: FID is biased at small n, so compare rows only at equal n.
+printed and written beside every figure: FID is biased at small n, so compare rows only at equal n, and
+beside experiments.diagnostics.fid_floor's floor at that n.
+
+Each FID comes with a 95% interval from --bootstrap resamples of its (subgoal, true keyframe) pairs.
+--features_out FILE.npz keeps every pair's features (format: docs/metrics.md), so that two planners
+evaluated on the same episodes compare pair by pair: `python -m experiments.compare A.npz B.npz`.
 """
 from __future__ import annotations
 
@@ -32,6 +37,11 @@ _STEPS = flags.DEFINE_integer('ddim_steps', None, 'DDIM steps per subgoal (0 = m
 _METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (feature net)')
 _INCEPTION = flags.DEFINE_string('inception', None, 'Inception-v3 weights .npz (instead of the feature net)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
+_FEATURES_OUT = flags.DEFINE_string('features_out', None, "write every pair's features here (.npz), for "
+                                    'experiments.compare of two planners')
+_BOOTSTRAP = flags.DEFINE_integer('bootstrap', 500, 'paired bootstrap resamples of each FID interval '
+                                  '(0 = none); about 0.3 s each once a set has more pairs than feature dims')
+_LABEL = flags.DEFINE_string('label', None, "this planner's name in experiments.compare tables")
 _PROGRESS = flags.DEFINE_bool('progress', True, 'progress bar over episodes (--noprogress for log files)')
 
 
@@ -45,6 +55,10 @@ def main(argv):
   # The method picks the planner too: susie loads the SuSIE-trained stage when the dir has one
   # (eval/__init__._ckpt_dir), not only S's tokens dropped from the CoTDiffusion planner.
   c.method = _METHOD.value
+  if _BOOTSTRAP.value < 0 or 0 < _BOOTSTRAP.value < 100:
+    raise app.UsageError(f'--bootstrap must be 0 or >= 100 (a 95% interval), got {_BOOTSTRAP.value}')
+  if _FEATURES_OUT.value and not _FEATURES_OUT.value.endswith('.npz'):
+    raise app.UsageError(f'--features_out must end in .npz, got {_FEATURES_OUT.value!r}')
   if not (c.metric_nets or _INCEPTION.value):
     raise app.UsageError('fidelity needs features: --metric_nets DIR (python -m experiments.train_metric_nets) '
                          'or --inception WEIGHTS.npz')
@@ -85,20 +99,31 @@ def main(argv):
       bar.update(n)
     bar.write(f'[fidelity] {task}: {c.episodes} episodes generated')
   bar.close()
-  rows = []
+  rows, sets = [], {}
   for (fam, mode), (gs, ts) in sorted(pools.items()):
-    rows.append(dict(family=fam, mode=mode,
-                     **fidlib.fid_and_kid(feature_fn(np.concatenate(gs)), feature_fn(np.concatenate(ts)))))
-  print(f'| family | mode | FID | KID (± std over subsets) | n generated / n reference |   features: {feature_name}')
+    fg, ft = feature_fn(np.concatenate(gs)), feature_fn(np.concatenate(ts))
+    sets[f'{fam}/{mode}/generated'], sets[f'{fam}/{mode}/reference'] = fg, ft
+    row = dict(family=fam, mode=mode, **fidlib.fid_and_kid(fg, ft))
+    if _BOOTSTRAP.value:
+      row.update(fidlib.fid_bootstrap(fg, ft, num_boot=_BOOTSTRAP.value))
+    rows.append(row)
+  print(f'| family | mode | FID | 95% (paired bootstrap) | KID (± std over subsets) | n generated / n reference |'
+        f'   features: {feature_name}')
   for r in rows:
-    print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_generated'], r['n_reference'])} | "
+    interval = f"[{r['fid_lo']:.3f}, {r['fid_hi']:.3f}]" if 'fid_lo' in r else '-'
+    print(f"| {r['family']} | {r['mode']} | {r['fid']:.3f} | {interval} | "
+          f"{fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_generated'], r['n_reference'])} | "
           f"{r['n_generated']} / {r['n_reference']} |")
+  out = {**cli.provenance(), 'method': _METHOD.value, 'label': _LABEL.value, 'level': c.level, 'split': 'eval',
+         'eval_seed': _SEED.value, 'tasks': list(c.tasks), 'episodes_per_task': c.episodes,
+         'features': feature_name, 'features_sha256': checksum,
+         'planner': evallib.settings_dict(settings.resolve(models.cfg)), 'model': prov['planner'], 'rows': rows}
+  out = json.loads(json.dumps(out, default=float))
+  if _FEATURES_OUT.value:
+    fidlib.save_features(_FEATURES_OUT.value, sets, {k: v for k, v in out.items() if k != 'rows'})
+    print(f'wrote {_FEATURES_OUT.value}')
   if _JSON.value:
-    out = {**cli.provenance(), 'method': _METHOD.value, 'level': c.level, 'split': 'eval', 'eval_seed': _SEED.value,
-           'tasks': list(c.tasks), 'episodes_per_task': c.episodes, 'features': feature_name,
-           'features_sha256': checksum, 'planner': evallib.settings_dict(settings.resolve(models.cfg)),
-           'model': prov['planner'], 'rows': rows}
-    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
+    cli.write_json(_JSON.value, out)
     print(f'wrote {_JSON.value}')
 
 

@@ -863,3 +863,26 @@ def test_policy_on_subgoals_measures_start_and_end_apart():
   s = pos.endpoint_summary(action, oracle, tol=0.03)
   assert s['n'] == 4 and s['both_within_tol'] == 0.75 and s['end_median'] == 0.0
   assert pos.endpoint_summary(action, oracle, tol=0.01)['both_within_tol'] == 0.5
+
+
+def test_fid_floor_reference_set_does_not_depend_on_the_batch_size():
+  """fid_floor's true keyframes: the same episodes, in order, whatever the batch split, and other
+  episodes for another seed (a fake rollout whose frames carry each episode key, and one step fewer
+  for the episodes whose key is odd, so the valid-step mask matters)."""
+  import jax
+  from experiments.diagnostics import fid_floor
+
+  def fake_run(keys):
+    data = np.asarray(jax.random.key_data(keys)).reshape(keys.shape[0], -1)[:, -1]
+    frames = (data[:, None, None, None, None, None] % 251 + np.arange(4)[None, :, None, None, None, None]) % 256
+    frames = np.broadcast_to(frames, (keys.shape[0], 4, 1, 2, 2, 3)).astype(np.uint8)
+    valid = np.ones((keys.shape[0], 4), bool)
+    valid[data % 2 == 1, 3] = False
+    return dict(frames=frames, frame_valid=valid)
+
+  whole = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 0, 7, 7)
+  split = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 0, 7, 3)
+  other = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 1, 7, 3)
+  assert 7 * 2 <= whole.shape[0] < 7 * 3 and whole.shape[1:] == (1, 2, 2, 3)
+  np.testing.assert_array_equal(whole, split)
+  assert not np.array_equal(whole, other)

@@ -75,6 +75,70 @@ def test_kid_of_whole_small_sets_prints_no_spread():
   assert '±' in fid.format_kid(0.1, 0.02, 20, 40, 40)
 
 
+def test_fast_fid_equals_the_sqrtm_reference_below_and_above_the_feature_dimension():
+  """fid_fast (nuclear norm when n <= d, two eigh when n > d) against frechet_distance's sqrtm."""
+  rng = np.random.default_rng(5)
+  for n, d in [(300, 6), (24, 40), (60, 60)]:
+    f1 = rng.normal(size=(n, d)) @ rng.normal(size=(d, d))
+    f2 = 1.5 * rng.normal(size=(n + 3, d)) + 0.3
+    mu1, s1 = fid.feature_stats(f1)
+    mu2, s2 = fid.feature_stats(f2)
+    assert fid.fid_fast(f1, f2) == pytest.approx(fid.frechet_distance(mu1, s1, mu2, s2), rel=1e-6, abs=1e-8)
+  same = rng.normal(size=(30, 50))
+  assert abs(fid.fid_fast(same, same)) < 1e-8
+
+
+def test_paired_fid_bootstrap_is_seeded_zero_for_a_planner_against_itself_and_finds_a_worse_one():
+  rng = np.random.default_rng(6)
+  n, d = 80, 12
+  ref = rng.normal(size=(n, d))
+  good = ref + 0.3 * rng.normal(size=(n, d))      # close to its own true keyframe, pair by pair
+  bad = ref + 1.0 * rng.normal(size=(n, d)) + 0.4
+  boot = fid.fid_bootstrap(good, ref, num_boot=200)
+  assert boot == fid.fid_bootstrap(good, ref, num_boot=200)
+  assert boot['fid_lo'] < boot['fid_hi'] and boot['num_boot'] == 200
+  self_diff = fid.fid_paired_difference(good, good, ref, num_boot=200)
+  assert self_diff['difference'] == 0 and self_diff['lo'] == self_diff['hi'] == 0 and self_diff['p_boot'] == 1
+  d_gb = fid.fid_paired_difference(good, bad, ref, num_boot=300)
+  assert d_gb['hi'] < 0 and d_gb['p_boot'] < 0.01 and d_gb['n_pairs'] == n
+  d_bg = fid.fid_paired_difference(bad, good, ref, num_boot=300)
+  assert d_bg['difference'] == pytest.approx(-d_gb['difference'])
+  assert d_gb['difference'] == pytest.approx(fid.fid_fast(good, ref) - fid.fid_fast(bad, ref))
+  with pytest.raises(ValueError, match='same shape'):
+    fid.fid_bootstrap(good[:-1], ref)
+
+
+def test_feature_files_round_trip_and_compare_refuses_other_reference_pairs(tmp_path):
+  from experiments import compare
+  rng = np.random.default_rng(7)
+  ref = rng.normal(size=(40, 6))
+  meta = dict(features_sha256='abc', eval_seed=0, level='L1', episodes_per_task=8, features='synthetic')
+  a = {'rearrange/autoregressive/generated': ref + 0.2 * rng.normal(size=ref.shape),
+       'rearrange/autoregressive/reference': ref}
+  b = {'rearrange/autoregressive/generated': ref + 0.8 * rng.normal(size=ref.shape),
+       'rearrange/autoregressive/reference': ref, 'reasoning/autoregressive/generated': ref,
+       'reasoning/autoregressive/reference': ref}
+  fid.save_features(str(tmp_path / 'a.npz'), a, dict(meta, label='a'))
+  fid.save_features(str(tmp_path / 'b.npz'), b, dict(meta, label='b'))
+  sa, ma = fid.load_features(str(tmp_path / 'a.npz'))
+  assert ma['label'] == 'a' and np.allclose(sa['rearrange/autoregressive/reference'], ref, atol=1e-6)
+  sb, mb = fid.load_features(str(tmp_path / 'b.npz'))
+  r = fid.compare_feature_files(sa, ma, sb, mb, num_boot=200)
+  assert r['unpaired'] == ['reasoning/autoregressive'] and len(r['rows']) == 1
+  assert r['rows'][0]['hi'] < 0
+  with pytest.raises(ValueError, match='eval_seed'):
+    fid.compare_feature_files(sa, ma, sb, dict(mb, eval_seed=1))
+  other = dict(sb, **{'rearrange/autoregressive/reference': ref + 1.0})
+  with pytest.raises(ValueError, match='reference features differ'):
+    fid.compare_feature_files(sa, ma, other, mb)
+  with pytest.raises(ValueError, match='family/mode'):
+    fid.save_features(str(tmp_path / 'c.npz'), {'rearrange': ref}, meta)
+  out = tmp_path / 'cmp.json'
+  assert compare.main([str(tmp_path / 'a.npz'), str(tmp_path / 'b.npz'), '--boot', '200', '--json', str(out)]) == 0
+  assert out.exists()
+  assert compare.main([str(tmp_path / 'a.npz'), str(tmp_path / 'b.npz'), '--boot', '5']) == 2
+
+
 def test_wilson_interval_known_values():
   lo, hi = stats.wilson_interval(8, 10)
   assert (lo, hi) == (pytest.approx(0.4902, abs=1e-4), pytest.approx(0.9433, abs=1e-4))

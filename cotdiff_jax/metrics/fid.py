@@ -117,6 +117,130 @@ def fid_and_kid(features_gen, features_ref, num_subsets: int = 50, subset_size: 
   return dict(fid=fid, kid=kid, kid_std=kid_std, kid_subset=size, n_generated=n_gen, n_reference=n_ref)
 
 
+def trace_sqrt_product(a_centered, b_centered) -> float:
+  """Tr (S1 S2)^(1/2) for S1 = A^T A / (n1 - 1), S2 = B^T B / (n2 - 1), from the centred features A
+  [n1, d] and B [n2, d], without a d x d sqrtm. The nonzero eigenvalues of S1 S2 are the squared
+  singular values of A B^T / sqrt((n1 - 1)(n2 - 1)), so when n <= d the trace is that matrix's nuclear
+  norm (an n1 x n2 SVD, exact at any rank, no ridge). When n > d it is the same trace through two
+  symmetric eigendecompositions of d x d matrices: Tr (S1^(1/2) S2 S1^(1/2))^(1/2)."""
+  a, b = np.asarray(a_centered, np.float64), np.asarray(b_centered, np.float64)
+  n1, n2, d = a.shape[0], b.shape[0], a.shape[1]
+  scale = np.sqrt((n1 - 1) * (n2 - 1))
+  if min(n1, n2) <= d:
+    return float(np.linalg.svd(a @ b.T, compute_uv=False).sum() / scale)
+  lam, u = np.linalg.eigh(a.T @ a / (n1 - 1))
+  half = u * np.sqrt(np.clip(lam, 0.0, None))          # S1^(1/2) = half @ u^T; its eigenbasis suffices
+  inner = half.T @ (b.T @ b / (n2 - 1)) @ half
+  return float(np.sqrt(np.clip(np.linalg.eigvalsh(inner), 0.0, None)).sum())
+
+
+def fid_fast(features1, features2) -> float:
+  """FID through trace_sqrt_product: what frechet_distance returns (to round-off) wherever S1 S2 has a
+  finite square root, fast enough to be recomputed a thousand times for a bootstrap."""
+  f1, f2 = _as_features(features1), _as_features(features2)
+  mu1, mu2 = f1.mean(0), f2.mean(0)
+  a, b = f1 - mu1, f2 - mu2
+  tr1 = (a * a).sum() / (f1.shape[0] - 1)
+  tr2 = (b * b).sum() / (f2.shape[0] - 1)
+  diff = mu1 - mu2
+  return float(diff @ diff + tr1 + tr2 - 2.0 * trace_sqrt_product(a, b))
+
+
+def fid_bootstrap(features_gen, features_ref, num_boot: int = 1000, seed: int = 0, level: float = 0.95) -> dict:
+  """Percentile interval of FID over paired resamples: row i of the two sets is one (generated subgoal,
+  true keyframe) pair, and a resample draws pairs with replacement, so both sets move together. The
+  interval is the spread of FID from a set of this size drawn again, not of its bias: a duplicated pair
+  lowers the effective n, so resampled FIDs sit a little above the point estimate. Compare planners
+  with fid_paired_difference, where that shift cancels."""
+  g, t = _paired(features_gen, features_ref)
+  rng = np.random.default_rng(seed)
+  vals = np.array([fid_fast(g[i], t[i]) for i in _resamples(rng, g.shape[0], num_boot)])
+  lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2])
+  return dict(fid_lo=float(lo), fid_hi=float(hi), fid_boot_std=float(vals.std()), num_boot=num_boot,
+              boot_seed=seed, level=level)
+
+
+def fid_paired_difference(gen_a, gen_b, features_ref, num_boot: int = 1000, seed: int = 0,
+                          level: float = 0.95) -> dict:
+  """FID(a) - FID(b) of two planners' subgoals for the same pairs (the same reference rows), with a
+  percentile interval over resamples that draw the same pair indices for both, and the two-sided
+  bootstrap p-value of 'no difference' (twice the smaller share of resampled differences on either
+  side of 0). Negative: a is closer to the true keyframes."""
+  a, t = _paired(gen_a, features_ref)
+  b, _ = _paired(gen_b, features_ref)
+  rng = np.random.default_rng(seed)
+  diffs = np.array([fid_fast(a[i], t[i]) - fid_fast(b[i], t[i]) for i in _resamples(rng, t.shape[0], num_boot)])
+  lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
+  p = min(1.0, 2.0 * min(np.mean(diffs <= 0), np.mean(diffs >= 0)))
+  return dict(difference=fid_fast(a, t) - fid_fast(b, t), lo=float(lo), hi=float(hi), p_boot=float(p),
+              num_boot=num_boot, boot_seed=seed, level=level, n_pairs=int(t.shape[0]))
+
+
+def compare_feature_files(sets_a: dict, meta_a: dict, sets_b: dict, meta_b: dict, num_boot: int = 1000,
+                          seed: int = 0) -> dict:
+  """Paired FID comparison of two experiments.fidelity --features_out files: for every family/mode both
+  hold, FID of each, FID(a) - FID(b) with its paired bootstrap interval (fid_paired_difference). Refuses
+  files whose reference keyframes differ (other episodes, seed or feature net), which would not pair."""
+  for key in ('features_sha256', 'eval_seed', 'level', 'episodes_per_task'):
+    if meta_a.get(key) != meta_b.get(key):
+      raise ValueError(f'{key} differs ({meta_a.get(key)!r} vs {meta_b.get(key)!r}): the two files do not '
+                       'hold the same reference pairs')
+  rows, unpaired = [], []
+  for name in sorted({k.rsplit('/', 1)[0] for k in sets_a} | {k.rsplit('/', 1)[0] for k in sets_b}):
+    ref_a, ref_b = sets_a.get(f'{name}/reference'), sets_b.get(f'{name}/reference')
+    if ref_a is None or ref_b is None:
+      unpaired.append(name)
+      continue
+    if ref_a.shape != ref_b.shape or not np.allclose(ref_a, ref_b, rtol=1e-5, atol=1e-5):
+      raise ValueError(f'{name}: the reference features differ between the files, so their pairs are not '
+                       'the same (other episodes or tasks)')
+    ga, gb = sets_a[f'{name}/generated'], sets_b[f'{name}/generated']
+    family, mode = name.split('/')
+    rows.append(dict(family=family, mode=mode, fid_a=fid_fast(ga, ref_a), fid_b=fid_fast(gb, ref_a),
+                     **fid_paired_difference(ga, gb, ref_a, num_boot=num_boot, seed=seed)))
+  return dict(rows=rows, unpaired=unpaired)
+
+
+def _paired(features_gen, features_ref) -> tuple[np.ndarray, np.ndarray]:
+  g, t = _as_features(features_gen), _as_features(features_ref)
+  if g.shape != t.shape:
+    raise ValueError(f'paired sets need the same shape, got {g.shape} and {t.shape}: row i of each is one '
+                     '(generated, true) pair')
+  if g.shape[0] < 3:
+    raise ValueError(f'need at least 3 pairs to resample, got {g.shape[0]}')
+  return g, t
+
+
+def _resamples(rng, n: int, num_boot: int):
+  if num_boot < 1:
+    raise ValueError(f'num_boot must be >= 1, got {num_boot}')
+  for _ in range(num_boot):
+    yield rng.integers(0, n, n)
+
+
+def save_features(path: str, sets: dict[str, np.ndarray], meta: dict) -> None:
+  """Feature sets (name -> [n, d]) and a JSON-able meta dict to one .npz, written to a temporary name
+  and renamed so that an interrupted run never leaves half a file under the real name."""
+  import json
+  import os
+  bad = [k for k in sets if k.count('/') != 2]
+  if bad or 'meta' in sets:
+    raise ValueError(f'feature set names must be family/mode/(generated|reference): {bad or ["meta"]}')
+  tmp = f'{path}.tmp.npz'
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  np.savez_compressed(tmp, meta=np.array(json.dumps(meta, default=float)),
+                      **{k: _as_features(v).astype(np.float32) for k, v in sets.items()})
+  os.replace(tmp, path)
+
+
+def load_features(path: str) -> tuple[dict[str, np.ndarray], dict]:
+  """(sets, meta) as save_features wrote them."""
+  import json
+  with np.load(path, allow_pickle=False) as z:
+    meta = json.loads(str(z['meta']))
+    return {k: np.asarray(z[k], np.float64) for k in z.files if k != 'meta'}, meta
+
+
 def format_kid(kid: float, kid_std: float, subset: int, n_generated: int, n_reference: int) -> str:
   """KID for a table: '± std' over subsets only when subsets are smaller than both sets; a subset of a
   whole set is the same every draw, so its spread would print as a meaningless 0."""
