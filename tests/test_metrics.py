@@ -216,3 +216,17 @@ def test_patch_mask_scores_count_the_moved_object_and_what_else_is_marked():
   assert empty['iou'] == 0.0 and np.isnan(empty['recall'])
   with pytest.raises(ValueError, match='one shape'):
     pixels.patch_mask_scores(truth[:1], truth)
+
+
+def test_paired_fid_intervals_cover_the_simulated_truth_and_reject_a_real_gap():
+  """fid_interval_coverage's simulation, small: under no difference the paired interval holds 0 in
+  most experiments; with a clear gap it holds the expected difference and not 0."""
+  from experiments.diagnostics import fid_interval_coverage as cov
+  rng = np.random.default_rng(0)
+  mix = rng.normal(size=(6, 6)) / np.sqrt(6) * np.linspace(2.0, 0.1, 6)
+  null = cov.coverage_row(rng, mix, 40, 0.5, 0.5, reps=12, boot=100, truth_sets=40)
+  gap = cov.coverage_row(rng, mix, 40, 0.3, 1.0, reps=12, boot=100, truth_sets=40)
+  assert null['covers_zero'] >= 10 and abs(null['expected_difference']) < null['sd_difference']
+  assert gap['expected_difference'] < -2 * gap['sd_difference']
+  assert gap['covers_expected'] >= 10 and gap['covers_zero'] == 0
+  assert gap['one_set_covers'] >= 10

@@ -147,33 +147,44 @@ def fid_fast(features1, features2) -> float:
 
 
 def fid_bootstrap(features_gen, features_ref, num_boot: int = 1000, seed: int = 0, level: float = 0.95) -> dict:
-  """Percentile interval of FID over paired resamples: row i of the two sets is one (generated subgoal,
-  true keyframe) pair, and a resample draws pairs with replacement, so both sets move together. The
-  interval is the spread of FID from a set of this size drawn again, not of its bias: a duplicated pair
-  lowers the effective n, so resampled FIDs sit a little above the point estimate. Compare planners
-  with fid_paired_difference, where that shift cancels."""
+  """Interval of FID over paired resamples: row i of the two sets is one (generated subgoal, true
+  keyframe) pair, and a resample draws pairs with replacement, so both sets move together. Duplicated
+  pairs lower the effective n, and FID's bias grows as n falls, so resampled FIDs sit above the
+  estimate (at n = 114, d = 768 by a third). The interval is therefore the resamples' spread around
+  their own mean, put around the estimate: FID + quantiles(resampled - mean(resampled)). It says how
+  far a set of this size drawn again would move, not how far FID is from its infinite-n value; tell
+  planners apart with fid_paired_difference."""
   g, t = _paired(features_gen, features_ref)
   rng = np.random.default_rng(seed)
   vals = np.array([fid_fast(g[i], t[i]) for i in _resamples(rng, g.shape[0], num_boot)])
-  lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2])
-  return dict(fid_lo=float(lo), fid_hi=float(hi), fid_boot_std=float(vals.std()), num_boot=num_boot,
-              boot_seed=seed, level=level)
+  point = fid_fast(g, t)
+  lo, hi = _recentred_interval(vals, point, level)
+  return dict(fid_lo=lo, fid_hi=hi, fid_boot_std=float(vals.std()), fid_boot_shift=float(vals.mean() - point),
+              num_boot=num_boot, boot_seed=seed, level=level)
 
 
 def fid_paired_difference(gen_a, gen_b, features_ref, num_boot: int = 1000, seed: int = 0,
                           level: float = 0.95) -> dict:
-  """FID(a) - FID(b) of two planners' subgoals for the same pairs (the same reference rows), with a
-  percentile interval over resamples that draw the same pair indices for both, and the two-sided
-  bootstrap p-value of 'no difference' (twice the smaller share of resampled differences on either
+  """FID(a) - FID(b) of two planners' subgoals for the same pairs (the same reference rows), with an
+  interval over resamples that draw the same pair indices for both, recentred on the estimate as in
+  fid_bootstrap (duplicates inflate a real difference's resampled size), and the two-sided bootstrap
+  p-value of 'no difference' (twice the smaller share of recentred resampled differences on either
   side of 0). Negative: a is closer to the true keyframes."""
   a, t = _paired(gen_a, features_ref)
   b, _ = _paired(gen_b, features_ref)
   rng = np.random.default_rng(seed)
   diffs = np.array([fid_fast(a[i], t[i]) - fid_fast(b[i], t[i]) for i in _resamples(rng, t.shape[0], num_boot)])
-  lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
-  p = min(1.0, 2.0 * min(np.mean(diffs <= 0), np.mean(diffs >= 0)))
-  return dict(difference=fid_fast(a, t) - fid_fast(b, t), lo=float(lo), hi=float(hi), p_boot=float(p),
+  point = fid_fast(a, t) - fid_fast(b, t)
+  lo, hi = _recentred_interval(diffs, point, level)
+  centred = diffs - diffs.mean() + point
+  p = 1.0 if point == 0 else min(1.0, 2.0 * min(np.mean(centred <= 0), np.mean(centred >= 0)))
+  return dict(difference=point, lo=lo, hi=hi, p_boot=float(p), boot_shift=float(diffs.mean() - point),
               num_boot=num_boot, boot_seed=seed, level=level, n_pairs=int(t.shape[0]))
+
+
+def _recentred_interval(vals: np.ndarray, point: float, level: float) -> tuple[float, float]:
+  lo, hi = np.quantile(vals - vals.mean(), [(1 - level) / 2, (1 + level) / 2])
+  return float(point + lo), float(point + hi)
 
 
 def compare_feature_files(sets_a: dict, meta_a: dict, sets_b: dict, meta_b: dict, num_boot: int = 1000,
