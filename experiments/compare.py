@@ -82,7 +82,7 @@ def _compare_fid(args, labels) -> int:
   print('|---|---|---|---|---|---|---|')
   for r in result['rows']:
     print(f"| {r['family']} | {r['mode']} | {r['fid_a']:.3f} | {r['fid_b']:.3f} | {r['difference']:+.3f} "
-          f"[{r['lo']:+.3f}, {r['hi']:+.3f}] | {r['p_boot']:.3g} | {r['n_pairs']} |")
+          f"[{r['lo']:+.3f}, {r['hi']:+.3f}] | {_p_text(r['p_boot'], args.boot)} | {r['n_pairs']} |")
   print(f'{args.boot} paired resamples of the pairs, seed 0')
   if result['unpaired']:
     print(f'not compared (in one file only): {", ".join(result["unpaired"])}')
@@ -92,6 +92,11 @@ def _compare_fid(args, labels) -> int:
     cli.write_json(args.json, result)
     print(f'wrote {args.json}')
   return 0
+
+
+def _p_text(p: float, boot: int) -> str:
+  """A bootstrap p resolves only to 2 / boot: none of the resampled differences crossed 0 prints as a bound."""
+  return f'< {2.0 / boot:.2g}' if p == 0 else f'{p:.3g}'
 
 
 if __name__ == '__main__':

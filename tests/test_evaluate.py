@@ -865,10 +865,11 @@ def test_policy_on_subgoals_measures_start_and_end_apart():
   assert pos.endpoint_summary(action, oracle, tol=0.01)['both_within_tol'] == 0.5
 
 
-def test_fid_floor_reference_set_does_not_depend_on_the_batch_size():
-  """fid_floor's true keyframes: the same episodes, in order, whatever the batch split, and other
-  episodes for another seed (a fake rollout whose frames carry each episode key, and one step fewer
-  for the episodes whose key is odd, so the valid-step mask matters)."""
+def test_fid_floor_sets_do_not_depend_on_the_batch_size_and_pair_the_still_planner():
+  """fid_floor's sets: the same episodes, in order, whatever the batch split, other episodes for another
+  seed, and the still planner's subgoal k = x_k (teacher-forced) or x_0 (autoregressive) beside the
+  true x_{k+1} (a fake rollout whose frame t of an episode is its key + t, and one step fewer for the
+  episodes whose key is odd, so the valid-step mask matters)."""
   import jax
   from experiments.diagnostics import fid_floor
 
@@ -880,9 +881,14 @@ def test_fid_floor_reference_set_does_not_depend_on_the_batch_size():
     valid[data % 2 == 1, 3] = False
     return dict(frames=frames, frame_valid=valid)
 
-  whole = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 0, 7, 7)
-  split = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 0, 7, 3)
-  other = fid_floor.true_next_keyframes(fake_run, 'rearrange', 'L1', 1, 7, 3)
-  assert 7 * 2 <= whole.shape[0] < 7 * 3 and whole.shape[1:] == (1, 2, 2, 3)
-  np.testing.assert_array_equal(whole, split)
-  assert not np.array_equal(whole, other)
+  whole = fid_floor.keyframe_sets(fake_run, 'rearrange', 'L1', 0, 7, 7)
+  split = fid_floor.keyframe_sets(fake_run, 'rearrange', 'L1', 0, 7, 3)
+  other = fid_floor.keyframe_sets(fake_run, 'rearrange', 'L1', 1, 7, 3)
+  ref = whole['reference']
+  assert 7 * 2 <= ref.shape[0] < 7 * 3 and ref.shape[1:] == (1, 2, 2, 3)
+  for k in whole:
+    np.testing.assert_array_equal(whole[k], split[k])
+    assert whole[k].shape == ref.shape
+  assert not np.array_equal(ref, other['reference'])
+  assert np.all(ref.astype(int) - whole['teacher_forced'] == 1)                  # x_{k+1} - x_k
+  assert set(np.unique(ref.astype(int) - whole['autoregressive'])) == {1, 2, 3}  # x_{k+1} - x_0, k = 0..2

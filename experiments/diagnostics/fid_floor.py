@@ -1,14 +1,19 @@
-"""The sampling floor of an FID table: FID / KID of the true next keyframes of one set of eval episodes
-against those of another set of the same size, per task family, with the features experiments.fidelity
-uses. FID is biased at small n, so a planner's FID means something only beside this floor at the same n
-(a perfect planner would score about the floor, not 0).
+"""Anchors of an FID table, per task family, with the features experiments.fidelity uses, on its
+reference set (eval seed --seed, the first --episodes episodes per task: the true next keyframes):
+
+* other episodes: the true next keyframes of another set of eval episodes of the same size (each of
+  --seeds). FID is biased at small n, so this says what FID sets of real keyframes of different scenes
+  score at this n. It is not a floor for a planner, whose subgoals show the very scenes of the
+  reference pairs and can score below it (session 42).
+* a still planner: every subgoal the frame it starts from, so no change is drawn: x_k for subgoal k in
+  teacher-forced mode, x_0 for every subgoal in autoregressive mode. A planner that does not beat this
+  has not learnt to imagine the step. --features_out keeps its features in fidelity's format, so that
+  `experiments.compare PLANNER.npz STILL.npz` pairs a planner against it.
 
   python -m experiments.diagnostics.fid_floor --ckpt_dir releases/cpu_tiny_scene --task rearrange \
-      --episodes 64 --metric_nets releases/metric_nets_tiny_768 --seeds 1,2
+      --episodes 64 --metric_nets releases/metric_nets_tiny_768 --seeds 1,2 --features_out still.npz
 
-The reference set is experiments.fidelity's (eval seed --seed, its first --episodes episodes per task);
-each of --seeds gives one other set of the same episode count. The planner is not run: --ckpt_dir only
-fixes the env (image size, views) that the episodes are rendered with.
+The planner is not run: --ckpt_dir only fixes the env (image size, views) the episodes are rendered with.
 """
 from __future__ import annotations
 
@@ -28,21 +33,30 @@ _BATCH = flags.DEFINE_integer('batch', None, 'episodes per batch')
 _CKPT = flags.DEFINE_string('ckpt_dir', None, 'a release or workdir whose env config renders the episodes')
 _METRIC_NETS = flags.DEFINE_string('metric_nets', None, 'frozen metric nets dir (feature net)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
+_FEATURES_OUT = flags.DEFINE_string('features_out', None, "the still planner's features (.npz, fidelity's format)")
+
+STILL_SOURCE = {'teacher_forced': 'x_k', 'autoregressive': 'x_0'}
 
 
-def true_next_keyframes(run, task, level, seed, episodes, batch):
-  """u8 [M, V, H, W, 3]: x_{k+1} of every step the oracle made in the first `episodes` eval episodes of
-  `seed` (the reference half of chains.pairs)."""
+def keyframe_sets(run, task, level, seed, episodes, batch) -> dict:
+  """u8 [M, V, H, W, 3] each, over every step the oracle made in the first `episodes` eval episodes of
+  `seed`: 'reference' x_{k+1} (the true half of chains.pairs), 'teacher_forced' x_k and 'autoregressive'
+  x_0 (the still planner's subgoal k in each mode)."""
   import jax
   import numpy as np
   from cotdiff_jax.eval import chains as chainlib
   from envs import rollout
-  out = []
+  out = {'reference': [], 'teacher_forced': [], 'autoregressive': []}
   for start in range(0, episodes, batch):
     n = min(batch, episodes - start)
     chain = jax.device_get(run(rollout.episode_keys(task, level, 'eval', seed, start, n)))
-    out.append(chainlib.pairs(np.asarray(chain['frames'])[:, 1:], chain)[1])
-  return np.concatenate(out)
+    frames = np.asarray(chain['frames'])
+    current, ref = chainlib.pairs(frames[:, :-1], chain)
+    first, _ = chainlib.pairs(np.broadcast_to(frames[:, :1], frames[:, 1:].shape), chain)
+    out['reference'].append(ref)
+    out['teacher_forced'].append(current)
+    out['autoregressive'].append(first)
+  return {k: np.concatenate(v) for k, v in out.items()}
 
 
 def main(argv):
@@ -54,6 +68,8 @@ def main(argv):
     c.tasks = evallib.parse_tasks(_TASK.value, c.level)
   if not c.metric_nets:
     raise app.UsageError('fid_floor needs --metric_nets DIR (the feature net experiments.fidelity used)')
+  if _FEATURES_OUT.value and not _FEATURES_OUT.value.endswith('.npz'):
+    raise app.UsageError(f'--features_out must end in .npz, got {_FEATURES_OUT.value!r}')
   seeds = [int(s) for s in _SEEDS.value]
   if _SEED.value in seeds:
     raise app.UsageError(f'--seeds {seeds} must not hold the reference seed --seed={_SEED.value}')
@@ -72,24 +88,35 @@ def main(argv):
     run = rollout.make_rollout_fn(env)
     fam = envcfg.FAMILY_OF_TASK[task]
     for s in [_SEED.value] + seeds:
-      pools.setdefault((fam, s), []).append(
-          true_next_keyframes(run, task, c.level, s, c.episodes, c.batch))
-  rows = []
-  for fam in sorted({f for f, _ in pools}):
-    ref = feature_fn(np.concatenate(pools[(fam, _SEED.value)]))
+      sets = keyframe_sets(run, task, c.level, s, c.episodes, c.batch)
+      for kind in (sets if s == _SEED.value else ('reference',)):
+        pools.setdefault((fam, s, kind), []).append(sets[kind])
+  rows, still_features = [], {}
+  for fam in sorted({f for f, _, _ in pools}):
+    ref = feature_fn(np.concatenate(pools[(fam, _SEED.value, 'reference')]))
     for s in seeds:
-      rows.append(dict(family=fam, seed=s, **fidlib.fid_and_kid(feature_fn(np.concatenate(pools[(fam, s)])), ref)))
-  print(f'| family | other seed | FID | KID | n other / n reference |   features: {feature_name}')
+      rows.append(dict(family=fam, against='other episodes', seed=s,
+                       **fidlib.fid_and_kid(feature_fn(np.concatenate(pools[(fam, s, 'reference')])), ref)))
+    for mode, source in STILL_SOURCE.items():
+      still = feature_fn(np.concatenate(pools[(fam, _SEED.value, mode)]))
+      still_features[f'{fam}/{mode}/generated'], still_features[f'{fam}/{mode}/reference'] = still, ref
+      rows.append(dict(family=fam, against=f'still planner ({mode}: {source})', seed=_SEED.value,
+                       **fidlib.fid_and_kid(still, ref)))
+  print(f'| family | set | seed | FID | KID | n / n reference |   features: {feature_name}')
   for r in rows:
-    print(f"| {r['family']} | {r['seed']} | {r['fid']:.3f} | "
+    print(f"| {r['family']} | {r['against']} | {r['seed']} | {r['fid']:.3f} | "
           f"{fidlib.format_kid(r['kid'], r['kid_std'], r['kid_subset'], r['n_generated'], r['n_reference'])} | "
           f"{r['n_generated']} / {r['n_reference']} |")
+  out = {**cli.provenance(), 'what': 'true keyframes of other eval episodes, and a still planner, against the '
+         'reference set', 'method': 'still', 'label': 'still', 'level': c.level, 'split': 'eval',
+         'eval_seed': _SEED.value, 'reference_seed': _SEED.value, 'seeds': seeds, 'tasks': list(c.tasks),
+         'episodes_per_task': c.episodes, 'features': feature_name, 'features_sha256': checksum, 'rows': rows}
+  out = json.loads(json.dumps(out, default=float))
+  if _FEATURES_OUT.value:
+    fidlib.save_features(_FEATURES_OUT.value, still_features, {k: v for k, v in out.items() if k != 'rows'})
+    print(f'wrote {_FEATURES_OUT.value}')
   if _JSON.value:
-    out = {**cli.provenance(), 'what': 'true keyframes of other eval episodes against the reference set',
-           'level': c.level, 'split': 'eval', 'reference_seed': _SEED.value, 'seeds': seeds,
-           'tasks': list(c.tasks), 'episodes_per_task': c.episodes, 'features': feature_name,
-           'features_sha256': checksum, 'rows': rows}
-    cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
+    cli.write_json(_JSON.value, out)
     print(f'wrote {_JSON.value}')
 
 

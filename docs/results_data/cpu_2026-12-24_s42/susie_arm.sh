@@ -1,0 +1,2 @@
+COMMON="--config.data.source=dataset --config.data.dirs=('data/rearrange_tiny_train',) --stage_steps susie=1600 --config.model.prompt.image_grid=(2,4) --config.model.unet.spatial_align=True --config.model.unet.scene_concat=True --config.diffusion.grid_every=800 --resume --noprogress"
+python -m experiments.train_all --config.workdir=runs/abl_susie $COMMON --stages susie --export runs/abl_susie_release > logs_s42/abl_susie.log 2>&1
