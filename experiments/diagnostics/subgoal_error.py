@@ -12,6 +12,8 @@ Per setting (DDIM steps : guidance weights) and task it prints, over the steps t
              showing a moved object in x_k or x_{k+1}, from object ids (the mask stage 1 learns);
   still_mse  the error on all other pixels (what a planner that invents objects pays).
 A planner that helps F has mse below copy_mse, and change_mse well below copy's change error.
+--method susie scores the SuSIE-style planner (the dir's SuSIE-trained stage when it has one, alignment
+tokens dropped), as experiments.fidelity does.
 With a mask gate (@GATE) it also gives gate_fraction, the share of pixels the gate lets E draw on, and
 gate_recall, the share of the changed pixels inside the gate.
 """
@@ -32,6 +34,7 @@ _CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir w
 _SETTINGS = flags.DEFINE_multi_string('settings', ['0:'], "'STEPS:W1,W2[@GATE]' (0 / empty = the model "
                                       "config's; @GATE: the mask gate at D's probability GATE)")
 _JSON = flags.DEFINE_string('json', None, 'write the rows here')
+_METHOD = flags.DEFINE_enum('method', 'cotdiff', ['cotdiff', 'susie'], 'with or without the alignment tokens')
 
 def parse_setting(text: str) -> tuple[int, tuple | None, float | None]:
   try:
@@ -43,8 +46,11 @@ def parse_setting(text: str) -> tuple[int, tuple | None, float | None]:
 def main(argv):
   del argv
   c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
+  c.method = _METHOD.value   # susie: the dir's SuSIE-trained stage when it has one (eval._ckpt_dir)
   from experiments.configs import eval as eval_configs
   settings_list = [parse_setting(s) for s in _SETTINGS.value]
+  if _METHOD.value == 'susie' and any(gate is not None for _, _, gate in settings_list):
+    raise app.UsageError('--method susie has no alignment module, so no mask gate: drop @GATE from --settings')
   import jax
   import numpy as np
   from cotdiff_jax.eval import chains as chainlib
@@ -74,7 +80,7 @@ def main(argv):
     settings = evallib.settings_from_config(c, steps=steps, weights=weights,
                                             gate=-1.0 if gate is None else gate)
     resolved = settings.resolve(models.cfg)
-    generate = chainlib.make_generator(models, settings)
+    generate = chainlib.make_generator(models, settings, use_align=_METHOD.value == 'cotdiff')
     for task, chain in chains.items():
       gen, true = chainlib.pairs(generate(params['planner'], chain, keys, 'teacher_forced'), chain)
       prev, _ = chainlib.pairs(np.asarray(chain['frames'])[:, :-1], chain)   # x_k of the same steps
@@ -92,7 +98,7 @@ def main(argv):
             f"{row['copy_change_mse']:.4f}), still pixels {row['still_mse']:.4f}, "
             f"{row['changed_fraction']:.1%} changed, n {row['n']}{gated}", flush=True)
   if _JSON.value:
-    cli.write_json(_JSON.value, {**cli.provenance(), 'eval_seed': _SEED.value,
+    cli.write_json(_JSON.value, {**cli.provenance(), 'method': _METHOD.value, 'eval_seed': _SEED.value,
                                  'episodes_per_task': c.episodes, 'model': prov['planner'], 'rows': rows})
     print(f'wrote {_JSON.value}')
 
