@@ -27,24 +27,27 @@ def cells(frames):
   return x.transpose(1, 0, 2, 3).reshape(v * h + 2, e * (w + 2), 3)
 
 
-def main():
+def draw(planners, out):
+  """One row per planner (name, ckpt[, method]; method susie = the dir's SuSIE-trained stage, no
+  alignment tokens) below x_0 and the true x_1, written to out."""
   chain, rows = None, []
-  for name, ckpt in PLANNERS:
+  for name, ckpt, *method in planners:
+    method = method[0] if method else 'cotdiff'
     c = cli.diagnostic_config(eval_configs.get_config('tiny'), 'rearrange', BATCH, ckpt)
-    models, params, _ = cli.load_trained(c, ('planner',))
-    if chain is None:   # the four planners share one env config (the same data), so one set of rollouts
+    c.method = method
+    models, params, prov = cli.load_trained(c, ('planner',))
+    if chain is None:   # the planners share one env config (the same data), so one set of rollouts
       chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, 'rearrange', c.level), 'rearrange', 'eval', 0)
       frames = np.asarray(chain['frames'])
       rows = [cells(frames[:SHOW, 0]), cells(frames[:SHOW, 1])]
-    generate = chainlib.make_generator(models, evallib.settings_from_config(c))
+    generate = chainlib.make_generator(models, evallib.settings_from_config(c), use_align=method == 'cotdiff')
     gen = generate(params['planner'], chain, chainlib.sampler_keys(0, 0, BATCH), 'autoregressive')
     rows.append(cells(np.asarray(gen)[:SHOW, 0]))
-    print(f'{name}: {ckpt}')
+    print(f"{name}: {prov['planner']['source']}")
   img = np.concatenate(rows, 0).repeat(SCALE, 0).repeat(SCALE, 1)
-  out = 'docs/img/training/s41_ablation_chains.png'
   render.write_png(out, img)
-  print(f'wrote {out}: rows x_0, true x_1, ' + ', '.join(n for n, _ in PLANNERS))
+  print(f'wrote {out}: rows x_0, true x_1, ' + ', '.join(p[0] for p in planners))
 
 
 if __name__ == '__main__':
-  main()
+  draw(PLANNERS, 'docs/img/training/s41_ablation_chains.png')

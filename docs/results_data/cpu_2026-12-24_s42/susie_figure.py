@@ -8,44 +8,16 @@ episodes; each cell the top view above the front view, 3x.
 
 (one-off: it reads the git-ignored runs/abl_susie_release that docs/training.md, session 42 rebuilds)
 """
-import numpy as np
+import importlib.util
+import os
 
-from cotdiff_jax import eval as evallib
-from cotdiff_jax.eval import chains as chainlib
-from envs.tabletop import render
-from experiments import cli
-from experiments.configs import eval as eval_configs
+# Session 41's figure script draws the rows; this one only names the planners.
+_S41 = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'cpu_2026-12-24_s41', 'ablation_figure.py')
+_spec = importlib.util.spec_from_file_location('s41_ablation_figure', _S41)
+s41 = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(s41)
 
 PLANNERS = (('control', 'releases/cpu_tiny_scene', 'cotdiff'), ('SuSIE-style', 'runs/abl_susie_release', 'susie'))
-SHOW, BATCH, SCALE = 6, 19, 3   # 19 episodes: the batch of session 41's figure, so the same samples
-
-
-def cells(frames):
-  """[E, V, H, W, 3] -> one row image, views stacked, 1-pixel white borders."""
-  e, v, h, w, _ = frames.shape
-  x = np.pad(frames.reshape(e, v * h, w, 3), ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=255)
-  return x.transpose(1, 0, 2, 3).reshape(v * h + 2, e * (w + 2), 3)
-
-
-def main():
-  chain, rows = None, []
-  for name, ckpt, method in PLANNERS:
-    c = cli.diagnostic_config(eval_configs.get_config('tiny'), 'rearrange', BATCH, ckpt)
-    c.method = method   # susie: the dir's SuSIE-trained stage (eval._ckpt_dir)
-    models, params, prov = cli.load_trained(c, ('planner',))
-    if chain is None:
-      chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, 'rearrange', c.level), 'rearrange', 'eval', 0)
-      frames = np.asarray(chain['frames'])
-      rows = [cells(frames[:SHOW, 0]), cells(frames[:SHOW, 1])]
-    generate = chainlib.make_generator(models, evallib.settings_from_config(c), use_align=method == 'cotdiff')
-    gen = generate(params['planner'], chain, chainlib.sampler_keys(0, 0, BATCH), 'autoregressive')
-    rows.append(cells(np.asarray(gen)[:SHOW, 0]))
-    print(f"{name}: {prov['planner']['source']}")
-  img = np.concatenate(rows, 0).repeat(SCALE, 0).repeat(SCALE, 1)
-  out = 'docs/img/training/s42_susie_chains.png'
-  render.write_png(out, img)
-  print(f'wrote {out}: rows x_0, true x_1, ' + ', '.join(n for n, _, _ in PLANNERS))
-
 
 if __name__ == '__main__':
-  main()
+  s41.draw(PLANNERS, 'docs/img/training/s42_susie_chains.png')
