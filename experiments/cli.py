@@ -84,6 +84,26 @@ def write_json(path: str, obj) -> None:
   os.replace(tmp, path)
 
 
+def check_features_out(path: str | None) -> None:
+  """--features_out of experiments.fidelity and diagnostics.fid_floor: unset, or a .npz path."""
+  if path and not path.endswith('.npz'):
+    from absl import app
+    raise app.UsageError(f'--features_out must end in .npz, got {path!r}')
+
+
+def write_fid_outputs(out: dict, feature_sets: dict, features_out: str | None, json_path: str | None) -> None:
+  """A FID command's results: `out` (with its rows) to json_path, and with features_out each pair's
+  features (cotdiff_jax/metrics/fid.save_features), whose meta is `out` less its rows."""
+  out = json.loads(json.dumps(out, default=float))
+  if features_out:
+    from cotdiff_jax.metrics import fid
+    fid.save_features(features_out, feature_sets, {k: v for k, v in out.items() if k != 'rows'})
+    print(f'wrote {features_out}')
+  if json_path:
+    write_json(json_path, out)
+    print(f'wrote {json_path}')
+
+
 def run(main) -> None:
   """absl's app.run, with the INFO chatter of the libraries under us (orbax logs every checkpoint save and
   load in a dozen lines) hidden unless the user asks for it with -v/--verbosity."""

@@ -19,8 +19,6 @@ evaluated on the same episodes compare pair by pair: `python -m experiments.comp
 """
 from __future__ import annotations
 
-import json
-
 from absl import app, flags
 
 from cotdiff_jax import eval as evallib
@@ -57,8 +55,7 @@ def main(argv):
   c.method = _METHOD.value
   if _BOOTSTRAP.value < 0 or 0 < _BOOTSTRAP.value < 100:
     raise app.UsageError(f'--bootstrap must be 0 or >= 100 (a 95% interval), got {_BOOTSTRAP.value}')
-  if _FEATURES_OUT.value and not _FEATURES_OUT.value.endswith('.npz'):
-    raise app.UsageError(f'--features_out must end in .npz, got {_FEATURES_OUT.value!r}')
+  cli.check_features_out(_FEATURES_OUT.value)
   if not (c.metric_nets or _INCEPTION.value):
     raise app.UsageError('fidelity needs features: --metric_nets DIR (python -m experiments.train_metric_nets) '
                          'or --inception WEIGHTS.npz')
@@ -118,13 +115,7 @@ def main(argv):
          'eval_seed': _SEED.value, 'tasks': list(c.tasks), 'episodes_per_task': c.episodes,
          'features': feature_name, 'features_sha256': checksum,
          'planner': evallib.settings_dict(settings.resolve(models.cfg)), 'model': prov['planner'], 'rows': rows}
-  out = json.loads(json.dumps(out, default=float))
-  if _FEATURES_OUT.value:
-    fidlib.save_features(_FEATURES_OUT.value, sets, {k: v for k, v in out.items() if k != 'rows'})
-    print(f'wrote {_FEATURES_OUT.value}')
-  if _JSON.value:
-    cli.write_json(_JSON.value, out)
-    print(f'wrote {_JSON.value}')
+  cli.write_fid_outputs(out, sets, _FEATURES_OUT.value, _JSON.value)
 
 
 if __name__ == '__main__':

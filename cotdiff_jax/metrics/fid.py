@@ -169,17 +169,19 @@ def fid_paired_difference(gen_a, gen_b, features_ref, num_boot: int = 1000, seed
   interval over resamples that draw the same pair indices for both, recentred on the estimate as in
   fid_bootstrap (duplicates inflate a real difference's resampled size), and the two-sided bootstrap
   p-value of 'no difference' (twice the smaller share of recentred resampled differences on either
-  side of 0). Negative: a is closer to the true keyframes."""
+  side of 0), beside each FID. Negative: a is closer to the true keyframes."""
   a, t = _paired(gen_a, features_ref)
   b, _ = _paired(gen_b, features_ref)
   rng = np.random.default_rng(seed)
   diffs = np.array([fid_fast(a[i], t[i]) - fid_fast(b[i], t[i]) for i in _resamples(rng, t.shape[0], num_boot)])
-  point = fid_fast(a, t) - fid_fast(b, t)
+  fid_a, fid_b = fid_fast(a, t), fid_fast(b, t)
+  point = fid_a - fid_b
   lo, hi = _recentred_interval(diffs, point, level)
   centred = diffs - diffs.mean() + point
   p = 1.0 if point == 0 else min(1.0, 2.0 * min(np.mean(centred <= 0), np.mean(centred >= 0)))
-  return dict(difference=point, lo=lo, hi=hi, p_boot=float(p), boot_shift=float(diffs.mean() - point),
-              num_boot=num_boot, boot_seed=seed, level=level, n_pairs=int(t.shape[0]))
+  return dict(fid_a=fid_a, fid_b=fid_b, difference=point, lo=lo, hi=hi, p_boot=float(p),
+              boot_shift=float(diffs.mean() - point), num_boot=num_boot, boot_seed=seed, level=level,
+              n_pairs=int(t.shape[0]))
 
 
 def _recentred_interval(vals: np.ndarray, point: float, level: float) -> tuple[float, float]:
@@ -207,7 +209,7 @@ def compare_feature_files(sets_a: dict, meta_a: dict, sets_b: dict, meta_b: dict
                        'the same (other episodes or tasks)')
     ga, gb = sets_a[f'{name}/generated'], sets_b[f'{name}/generated']
     family, mode = name.split('/')
-    rows.append(dict(family=family, mode=mode, fid_a=fid_fast(ga, ref_a), fid_b=fid_fast(gb, ref_a),
+    rows.append(dict(family=family, mode=mode,
                      **fid_paired_difference(ga, gb, ref_a, num_boot=num_boot, seed=seed)))
   return dict(rows=rows, unpaired=unpaired)
 

@@ -17,8 +17,6 @@ The planner is not run: --ckpt_dir only fixes the env (image size, views) the ep
 """
 from __future__ import annotations
 
-import json
-
 from absl import app, flags
 
 from cotdiff_jax import eval as evallib
@@ -68,8 +66,7 @@ def main(argv):
     c.tasks = evallib.parse_tasks(_TASK.value, c.level)
   if not c.metric_nets:
     raise app.UsageError('fid_floor needs --metric_nets DIR (the feature net experiments.fidelity used)')
-  if _FEATURES_OUT.value and not _FEATURES_OUT.value.endswith('.npz'):
-    raise app.UsageError(f'--features_out must end in .npz, got {_FEATURES_OUT.value!r}')
+  cli.check_features_out(_FEATURES_OUT.value)
   seeds = [int(s) for s in _SEEDS.value]
   if _SEED.value in seeds:
     raise app.UsageError(f'--seeds {seeds} must not hold the reference seed --seed={_SEED.value}')
@@ -111,13 +108,7 @@ def main(argv):
          'reference set', 'method': 'still', 'label': 'still', 'level': c.level, 'split': 'eval',
          'eval_seed': _SEED.value, 'reference_seed': _SEED.value, 'seeds': seeds, 'tasks': list(c.tasks),
          'episodes_per_task': c.episodes, 'features': feature_name, 'features_sha256': checksum, 'rows': rows}
-  out = json.loads(json.dumps(out, default=float))
-  if _FEATURES_OUT.value:
-    fidlib.save_features(_FEATURES_OUT.value, still_features, {k: v for k, v in out.items() if k != 'rows'})
-    print(f'wrote {_FEATURES_OUT.value}')
-  if _JSON.value:
-    cli.write_json(_JSON.value, out)
-    print(f'wrote {_JSON.value}')
+  cli.write_fid_outputs(out, still_features, _FEATURES_OUT.value, _JSON.value)
 
 
 if __name__ == '__main__':
