@@ -1,9 +1,22 @@
 """python -m experiments.bench_train [--config=experiments/configs/train.py:tiny|gpu] [--steps N] [--json FILE]
+    [--profile DIR]
 
 Examples/s, step time and model FLOPs utilisation of each stage's update on synthetic batches of the
 configured global batch. FLOPs: the compiled update's own count (XLA cost_analysis); peak: a large
 bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) / peak.
+
+--profile DIR: after the timed steps, PROFILE_STEPS more under jax.profiler, the trace in
+DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev), and in the JSON where the update's time
+goes: each XLA op's time per step from the trace, grouped by what the compiled HLO says the op is
+(convolution, matmul, reduction or elementwise fusion, copy, ...), the busy time against the step's wall
+time (on a GPU the rest is launch gaps and host work; a CPU runs ops on several threads at once, so
+there busy can exceed wall), and the slowest ops.
 """
+import glob
+import gzip
+import json
+import os
+import re
 import time
 
 from absl import flags
@@ -15,6 +28,122 @@ _STEPS = flags.DEFINE_integer('steps', 5, 'timed updates per stage (after one wa
 _STAGES = flags.DEFINE_list('stages', ['align', 'diffusion', 'policy'], 'stages to time')
 _MATMUL = flags.DEFINE_integer('matmul', None, 'peak matmul size (default 8192 on GPU, 1024 on CPU)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
+_PROFILE = flags.DEFINE_string('profile', None, 'trace PROFILE_STEPS more updates per stage into DIR/<stage>/')
+
+PROFILE_STEPS = 3
+TOP_OPS = 15
+
+_HLO_LINE = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+) = .*?\s([a-z][\w\-]*)\(')
+
+
+def hlo_op_kinds(hlo_text: str) -> dict:
+  """{instruction name: kind} of a compiled module's HLO text, the kinds a profile is grouped by:
+  'convolution', 'matmul', 'reduction fusion', 'elementwise fusion', 'copy / transpose', or the opcode.
+  A fusion is named by what it holds: its fused computation's convolution or dot, else its XLA kind
+  (kInput fusions are reductions). Custom calls are named by their target (cuDNN convolutions, cuBLAS
+  gemms, Triton gemm fusions)."""
+  kinds, body, comp = {}, {}, None
+  for line in hlo_text.splitlines():
+    head = re.match(r'^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$', line)
+    if head and '=' not in line.split('{')[0]:
+      comp = head.group(1)
+      body[comp] = []
+      continue
+    m = _HLO_LINE.match(line)
+    if not m:
+      continue
+    name, op = m.groups()
+    if comp is not None:
+      body[comp].append(op)
+    kinds[name] = (op, line)
+  out = {}
+  for name, (op, line) in kinds.items():
+    out[name] = _kind_of(op, line, body)
+  return out
+
+
+def _kind_of(op: str, line: str, body: dict) -> str:
+  low = line.lower()
+  if op == 'custom-call':
+    if 'conv' in low:
+      return 'convolution'
+    if 'gemm' in low or 'matmul' in low or 'cublas' in low:
+      return 'matmul'
+    return 'custom-call'
+  if op == 'fusion':
+    called = re.search(r'calls=%?([\w.\-]+)', line)
+    ops = body.get(called.group(1), []) if called else []
+    if 'convolution' in ops:
+      return 'convolution'
+    if 'dot' in ops or 'triton_gemm' in low or '__triton' in low:
+      return 'matmul'
+    if 'kind=kinput' in low or 'reduce' in ops:
+      return 'reduction fusion'
+    if ops and set(ops) <= {'parameter', 'copy', 'transpose', 'bitcast', 'reshape'}:
+      return 'copy / transpose'
+    return 'elementwise fusion'
+  if op == 'convolution':
+    return 'convolution'
+  if op == 'dot':
+    return 'matmul'
+  if op in ('copy', 'transpose', 'copy-start', 'copy-done'):
+    return 'copy / transpose'
+  if op in ('reduce', 'reduce-window'):
+    return 'reduction fusion'
+  return op
+
+
+def trace_op_seconds(trace_path: str) -> dict:
+  """{hlo_op: seconds} summed over a perfetto trace's events of XLA ops (args carry hlo_op); on a GPU the
+  device's kernel events only, where the trace has any, so host-side launches are not counted twice."""
+  with gzip.open(trace_path, 'rt') as f:
+    events = json.load(f)['traceEvents']
+  devices = {e['pid'] for e in events if e.get('ph') == 'M' and e.get('name') == 'process_name'
+             and str((e.get('args') or {}).get('name', '')).startswith('/device:')}
+  ops = [e for e in events if e.get('ph') == 'X' and (e.get('args') or {}).get('hlo_op')]
+  on_device = [e for e in ops if e.get('pid') in devices]
+  out = {}
+  for e in on_device or ops:
+    op = e['args']['hlo_op']
+    out[op] = out.get(op, 0.0) + float(e.get('dur', 0.0)) * 1e-6      # perfetto durations are in us
+  return out
+
+
+def profile_summary(op_seconds: dict, kinds: dict, steps: int, wall_s: float) -> dict:
+  """Per step: busy seconds, wall seconds, seconds and share by op kind, and the TOP_OPS slowest ops."""
+  busy = sum(op_seconds.values())
+  by_kind = {}
+  for op, sec in op_seconds.items():
+    k = kinds.get(op, 'unknown')
+    by_kind[k] = by_kind.get(k, 0.0) + sec
+  top = sorted(op_seconds.items(), key=lambda kv: -kv[1])[:TOP_OPS]
+  return dict(
+      steps=steps, wall_s_per_step=wall_s / steps, busy_s_per_step=busy / steps,
+      busy_fraction=busy / wall_s if wall_s > 0 else 0.0,
+      by_kind={k: dict(s_per_step=v / steps, share=v / busy if busy else 0.0)
+               for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
+      top_ops=[dict(op=op, kind=kinds.get(op, 'unknown'), s_per_step=sec / steps,
+                    share=sec / busy if busy else 0.0) for op, sec in top])
+
+
+def profile_update(compiled, st, batch, out_dir: str):
+  """PROFILE_STEPS updates under jax.profiler -> (st, profile_summary of them)."""
+  import jax
+  os.makedirs(out_dir, exist_ok=True)
+  jax.profiler.start_trace(out_dir, create_perfetto_trace=True)
+  t = time.perf_counter()
+  for _ in range(PROFILE_STEPS):
+    st, m = compiled(st, batch)
+  jax.block_until_ready(m)
+  wall = time.perf_counter() - t
+  jax.profiler.stop_trace()
+  traces = sorted(glob.glob(os.path.join(out_dir, 'plugins', 'profile', '*', 'perfetto_trace.json.gz')))
+  if not traces:
+    raise RuntimeError(f'jax.profiler wrote no perfetto trace under {out_dir}')
+  summary = profile_summary(trace_op_seconds(traces[-1]), hlo_op_kinds(compiled.as_text()),
+                            PROFILE_STEPS, wall)
+  summary['trace'] = traces[-1]
+  return st, summary
 
 
 def _flops(compiled) -> float:
@@ -38,7 +167,7 @@ def peak_flops(n: int) -> float:
   return 2.0 * n ** 3 * reps / (time.perf_counter() - t)
 
 
-def bench_stage(c, stage: str, steps: int) -> dict:
+def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None) -> dict:
   import jax
   import jax.numpy as jnp
   from cotdiff_jax import models as models_lib
@@ -65,8 +194,11 @@ def bench_stage(c, stage: str, steps: int) -> dict:
     st, m = compiled(st, batch)
   jax.block_until_ready(m)
   step_s = (time.perf_counter() - t) / steps
-  return dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
-              flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype)
+  row = dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
+             flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype)
+  if profile_dir:
+    _, row['profile'] = profile_update(compiled, st, batch, os.path.join(profile_dir, stage))
+  return row
 
 
 def main(argv):
@@ -82,12 +214,17 @@ def main(argv):
   rows = []
   out = dict(cli.provenance(), preset=c.preset, peak_flops=peak, peak_matmul=n, stages=rows)
   for stage in _STAGES.value:
-    r = bench_stage(c, stage, _STEPS.value)
+    r = bench_stage(c, stage, _STEPS.value, _PROFILE.value)
     r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0
     rows.append(r)
     print(f'{stage:10s} batch {r["global_batch"]:5d}  {r["examples_per_s"]:9.1f} ex/s  step '
           f'{1e3 * r["step_s"]:8.2f} ms  {r["flops_per_step"] / 1e9:8.2f} GFLOP  MFU {100 * r["mfu"]:5.1f}%  '
           f'(compile {r["compile_s"]:.1f} s)', flush=True)
+    if 'profile' in r:
+      pr = r['profile']
+      print(f'  profile: {1e3 * pr["busy_s_per_step"]:.2f} ms busy of {1e3 * pr["wall_s_per_step"]:.2f} ms '
+            f'per step; ' + ', '.join(f'{k} {100 * v["share"]:.0f}%' for k, v in pr['by_kind'].items()),
+            flush=True)
     if _JSON.value:  # after every stage, so a run cut short still leaves what it measured
       cli.write_json(_JSON.value, out)
   print(f'on {out["device"]}')

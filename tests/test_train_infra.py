@@ -315,3 +315,34 @@ def test_debias_ema_recovers_the_average_of_the_trained_iterates():
   np.testing.assert_allclose(got['frozen'], p0['frozen'], rtol=1e-6)
   with pytest.raises(ValueError, match='nothing to recover'):
     debias(e, p0, {'w': True, 'frozen': False}, 0.99999, 10)
+
+
+def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
+  """bench_train --profile: every XLA op the trace times is an instruction of the compiled module, so
+  each gets a kind from its HLO; a convolution and a matmul are found as such, and the kinds' shares of
+  the busy time add up to one."""
+  from experiments import bench_train
+
+  def loss(w, v, x):
+    y = jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    return (jax.nn.silu(y - y.mean(axis=(1, 2), keepdims=True)) @ v).sum()
+
+  args = (jnp.ones((3, 3, 4, 8)), jnp.ones((8, 8)), jnp.ones((16, 16, 16, 4)))
+  compiled = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(*args).compile()
+
+  class Update:   # the (state, batch) -> (state, metrics) call profile_update times
+    def __call__(self, st, batch):
+      return st, compiled(*args)
+
+    def as_text(self):
+      return compiled.as_text()
+
+  _, prof = bench_train.profile_update(Update(), None, None, str(tmp_path))
+  assert os.path.exists(prof['trace'])
+  kinds = bench_train.hlo_op_kinds(compiled.as_text())
+  timed = bench_train.trace_op_seconds(prof['trace'])
+  assert timed and set(timed) <= set(kinds)
+  assert {'convolution', 'matmul'} <= set(prof['by_kind'])
+  assert all(prof['by_kind'][k]['s_per_step'] > 0 for k in ('convolution', 'matmul'))
+  np.testing.assert_allclose(sum(v['share'] for v in prof['by_kind'].values()), 1.0, rtol=1e-9)
+  assert prof['steps'] == bench_train.PROFILE_STEPS and prof['wall_s_per_step'] > 0
