@@ -6,7 +6,8 @@ configured global batch. FLOPs: the compiled update's own count (XLA cost_analys
 bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) / peak.
 
 --profile DIR: after the timed steps, PROFILE_STEPS more under jax.profiler, the trace in
-DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev), and in the JSON where the update's time
+DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev) beside the compiled update's HLO
+(update_hlo.txt.gz, which the trace's op names name), and in the JSON where the update's time
 goes: each XLA op's time per step from the trace, grouped by what the compiled HLO says the op is
 (convolution, matmul, reduction or elementwise fusion, copy, ...), the busy time against the step's wall
 time (on a GPU the rest is launch gaps and host work; a CPU runs ops on several threads at once, so
@@ -140,8 +141,10 @@ def profile_update(compiled, st, batch, out_dir: str):
   traces = sorted(glob.glob(os.path.join(out_dir, 'plugins', 'profile', '*', 'perfetto_trace.json.gz')))
   if not traces:
     raise RuntimeError(f'jax.profiler wrote no perfetto trace under {out_dir}')
-  summary = profile_summary(trace_op_seconds(traces[-1]), hlo_op_kinds(compiled.as_text()),
-                            PROFILE_STEPS, wall)
+  hlo = compiled.as_text()
+  with gzip.open(os.path.join(out_dir, 'update_hlo.txt.gz'), 'wt') as f:   # what the trace's op names name
+    f.write(hlo)
+  summary = profile_summary(trace_op_seconds(traces[-1]), hlo_op_kinds(hlo), PROFILE_STEPS, wall)
   summary['trace'] = traces[-1]
   return st, summary
 
