@@ -319,8 +319,8 @@ def test_debias_ema_recovers_the_average_of_the_trained_iterates():
 
 def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
   """bench_train --profile: every XLA op the trace times is an instruction of the compiled module, so
-  each gets a kind from its HLO; a convolution and a matmul are found as such, and the kinds' shares of
-  the busy time add up to one."""
+  each gets a kind and a scope from its HLO; a convolution and a matmul are found as such, and the
+  kinds' shares of the busy time add up to one."""
   from experiments import bench_train
 
   def loss(w, v, x):
@@ -339,9 +339,9 @@ def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
 
   _, prof = bench_train.profile_update(Update(), None, None, str(tmp_path))
   assert os.path.exists(prof['trace'])
-  kinds = bench_train.hlo_op_kinds(compiled.as_text())
-  timed = bench_train.trace_op_seconds(prof['trace'])
-  assert timed and set(timed) <= set(kinds)
+  ops = bench_train.hlo_ops(compiled.as_text())
+  timed = bench_train.trace_op_seconds(prof['trace'], ops)
+  assert timed and set(timed) <= set(ops)
   assert {'convolution', 'matmul'} <= set(prof['by_kind'])
   assert all(prof['by_kind'][k]['s_per_step'] > 0 for k in ('convolution', 'matmul'))
   np.testing.assert_allclose(sum(v['share'] for v in prof['by_kind'].values()), 1.0, rtol=1e-9)
