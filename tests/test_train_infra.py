@@ -346,3 +346,44 @@ def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
   assert all(prof['by_kind'][k]['s_per_step'] > 0 for k in ('convolution', 'matmul'))
   np.testing.assert_allclose(sum(v['share'] for v in prof['by_kind'].values()), 1.0, rtol=1e-9)
   assert prof['steps'] == bench_train.PROFILE_STEPS and prof['wall_s_per_step'] > 0
+
+
+def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_path):
+  """On a GPU, XLA runs fusions inside command buffers (CUDA graphs): a kernel's hlo_op is then
+  'command_buffer_N' and its name the fusion's, '.' written '_'. trace_op_seconds maps it back to the
+  HLO instruction, keeps a library kernel under its own name, counts device kernels only (not the host
+  thunks that launched them), and profile_summary gives each its kind and model scope."""
+  import gzip
+  from experiments import bench_train
+  hlo = textwrap.dedent('''\
+      %fused_add (p0: f32[8]) -> f32[8] {
+        %p0 = f32[8]{0} parameter(0)
+        ROOT %add.1 = f32[8]{0} add(%p0, %p0)
+      }
+      ENTRY %main (a: f32[8]) -> f32[8] {
+        %a = f32[8]{0} parameter(0)
+        %loop_add_fusion.1 = f32[8]{0} fusion(%a), kind=kLoop, calls=%fused_add, metadata={op_name="jit(update)/jvp(Planner.denoise)/unet/mid_0/add"}
+        ROOT %custom-call.3 = f32[8]{0} custom-call(%loop_add_fusion.1), custom_call_target="__cublas$gemm"
+      }
+      ''')
+  ops = bench_train.hlo_ops(hlo)
+  assert ops['loop_add_fusion.1'] == ('elementwise fusion', 'denoise/unet/mid_0')
+  assert ops['custom-call.3'][0] == 'matmul'
+  meta = [{'ph': 'M', 'name': 'process_name', 'pid': 1, 'args': {'name': '/device:GPU:0'}},
+          {'ph': 'M', 'name': 'process_name', 'pid': 7, 'args': {'name': '/host:CPU'}}]
+  kernel = lambda name, op, dur, pid=1: {'ph': 'X', 'pid': pid, 'name': name, 'dur': dur, 'args': {'hlo_op': op}}
+  events = meta + [kernel('loop_add_fusion_1', 'command_buffer_4', 30.0),
+                   kernel('loop_add_fusion_1', 'command_buffer_4', 10.0),
+                   kernel('nvjet_sm90_tst_128x96', 'command_buffer_4', 20.0),
+                   kernel('custom-call.3', 'custom-call.3', 40.0),
+                   kernel('thunk', 'command_buffer_4', 500.0, pid=7)]
+  path = tmp_path / 'trace.json.gz'
+  with gzip.open(path, 'wt') as f:
+    json.dump({'traceEvents': events}, f)
+  sec = bench_train.trace_op_seconds(str(path), ops)
+  assert sec.keys() == {'loop_add_fusion.1', 'kernel:nvjet_sm90_tst_128x96', 'custom-call.3'}
+  np.testing.assert_allclose(sec['loop_add_fusion.1'], 40e-6)
+  prof = bench_train.profile_summary(sec, ops, steps=2, wall_s=200e-6)
+  np.testing.assert_allclose(prof['busy_fraction'], 0.5)
+  np.testing.assert_allclose(prof['by_kind']['matmul']['s_per_step'], 30e-6)
+  assert set(prof['by_scope']) == {'denoise/unet/mid_0', 'library kernel', 'other'}
