@@ -465,36 +465,6 @@ def test_push_block_frame_inverts_the_oracles_push_and_decodes_back():
     assert (np.linalg.norm(cells_out[:, :2] - cells_out[:, 3:5], axis=-1) >= sep - 1e-6).all()
 
 
-def test_block_frame_push_decode_keeps_the_push_inside_the_workspace():
-  """A block-frame head's decoded push (with a least travel) is one the env does not clip whenever such a
-  pair of candidate cells exists: a place cell at the workspace's edge puts the plate 3.5 cm beyond it,
-  outside, so the next-best place is taken; a decode whose push was inside anyway is unchanged."""
-  from envs.tabletop import assets
-  from envs.tabletop import env as env_lib
-  bx, by = 12, 16
-  (x0, x1), (y0, y1) = assets.WORKSPACE_X, assets.WORKSPACE_Y
-  layout = {'x0': (x0, x1, bx), 'x1': (x0, x1, bx), 'y0': (y0, y1, by), 'y1': (y0, y1, by),
-            'yaw0': (-np.pi, np.pi, 4), 'yaw1': (-np.pi, np.pi, 4)}
-  cx = x0 + (np.arange(bx) + 0.5) * (x1 - x0) / bx
-  maps = jax.random.normal(jax.random.PRNGKey(5), (6, bx, by, 2))
-  maps = maps.at[0, 5, 8, 0].set(9.0).at[0, 11, 8, 1].set(9.0).at[0, 9, 8, 1].set(8.0)
-  logits = {'yaw0': jnp.zeros((6, 4)), 'yaw1': jnp.zeros((6, 4))}
-  logits.update(policy.pick_place_logits(maps, bx, by))
-  travel = 0.012
-  got = np.asarray(policy.decode(logits, layout, travel, push='block'))
-  cells = np.asarray(policy.push_to_block_frame(jnp.asarray(got)))
-  free = policy._separated_pick_place(logits['xy_maps'], layout, policy.push_cell_separation(travel, 'block'))
-  free = np.stack([np.asarray(free[k]) for k in ('x0', 'y0', 'x1', 'y1')], -1)
-  free_inside = np.asarray(policy.block_push_inside(jnp.asarray(free[:, :2]), jnp.asarray(free[:, 2:]), layout))
-  assert not free_inside[0]                                   # the best pair's push leaves the workspace
-  np.testing.assert_allclose(cells[0, [0, 3]], [cx[5], cx[9]], atol=1e-6)
-  np.testing.assert_allclose(cells[1:][free_inside[1:]][:, [0, 1, 3, 4]], free[1:][free_inside[1:]], atol=1e-6)
-  for a in got:
-    assert not bool(env_lib.clip_action(jnp.asarray(a))[1])
-  spatula = np.asarray(policy.decode(logits, layout, travel, push='spatula'))
-  np.testing.assert_allclose(spatula[0, [0, 3]], [cx[5], cx[11]], atol=1e-6)   # the env's poses: no rule
-
-
 def test_policy_loss_trains_push_episodes_on_block_frame_targets():
   """With push_target 'block' the policy stage's loss sees push transitions' actions in the block frame
   and the others' as they are; with 'spatula' every action as it is."""

@@ -286,9 +286,7 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
   least distance the pushed block must travel (push_cell_separation turns it into cells), since F's
   stalled pushes were shorter than any the oracle writes and moved nothing (docs/training.md, session
   15; off by default, session 16); yaws, which a push ignores, turn nothing. Block-frame cells are
-  decoded into the env's push, and `avoid`'s tried pushes (env actions) are compared in that frame;
-  with separation > 0 a block-frame pair whose push the env would clip is chosen only when no other
-  is left (_separated_pick_place), so the rule changes no decoded push that the env did not clip.
+  decoded into the env's push, and `avoid`'s tried pushes (env actions) are compared in that frame.
 
   avoid (retry after a stall; heads with joint maps): (pick_xy f32 [B, M, 2], place_xy f32 [B, M, 2],
   mask bool [B, M]), the primitives already tried since the scene last changed. A row with any entry is
@@ -307,56 +305,37 @@ def decode(logits, layout, separation: float = 0.0, avoid=None, retry_radius: fl
     tried = push_to_block_frame(jnp.concatenate([pick_xy, jnp.zeros_like(pick_xy[..., :1]), place_xy,
                                                  jnp.zeros_like(place_xy[..., :1])], -1))
     avoid = (tried[..., 0:2], tried[..., 3:5], mask)
-  action = _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule=False,
-                         block_push=block)
+  action = _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule=False)
   return push_from_block_frame(action) if block else action
 
 
-def block_push_inside(start, end, layout):
-  """bool [...]: the env's push for block-frame cells start, end f32 [..., 2] lies inside the workspace
-  (the bins' range), so the env will not clip it. A spatula-frame cell is the env's pose itself and
-  always inside; a block-frame start near the edge puts the plate PUSH_START_AHEAD behind it, outside."""
-  u, _ = constraints.unit_direction(end - start)
-  pose0 = start + constraints.PUSH_START_AHEAD * u
-  pose1 = end + constraints.PUSH_END_BEYOND * u
-  lo = jnp.array([layout['x0'][0], layout['y0'][0]], jnp.float32) - 1e-6
-  hi = jnp.array([layout['x0'][1], layout['y0'][1]], jnp.float32) + 1e-6
-  return jnp.all((pose0 >= lo) & (pose0 <= hi) & (pose1 >= lo) & (pose1 <= hi), -1)
-
-
-def _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule: bool,
-                  block_push: bool = False):
+def _decode_cells(logits, layout, separation, avoid, retry_radius, turn_rule: bool):
   cols = {k: bin_centre(jnp.argmax(logits[k], -1), *layout[k]) for k in ACTION_KEYS}
   maps = logits.get('xy_maps')
   unturned = jnp.abs(layers_wrap(cols['yaw1'] - cols['yaw0'])) < SEPARATION_MAX_TURN
   if not turn_rule:
     unturned = jnp.ones_like(unturned)
   if separation > 0 and maps is not None:
-    for k, v in _separated_pick_place(maps, layout, separation, block_push=block_push).items():
+    for k, v in _separated_pick_place(maps, layout, separation).items():
       cols[k] = jnp.where(unturned, v, cols[k])
   if avoid is not None and retry_radius > 0 and maps is not None:
     pick_xy, place_xy, mask = avoid
     chex.assert_equal_shape_prefix((pick_xy, place_xy, mask), 2)
     retrying = mask.any(-1)
     # A rotation in place keeps its pick and place together (no separation), as without a retry.
-    apart = _separated_pick_place(maps, layout, separation, avoid, retry_radius, block_push=block_push)
-    together = (_separated_pick_place(maps, layout, 0.0, avoid, retry_radius, block_push=block_push)
-                if separation > 0 else apart)
+    apart = _separated_pick_place(maps, layout, separation, avoid, retry_radius)
+    together = _separated_pick_place(maps, layout, 0.0, avoid, retry_radius) if separation > 0 else apart
     for k in ('x0', 'y0', 'x1', 'y1'):
       cols[k] = jnp.where(retrying, jnp.where(unturned, apart[k], together[k]), cols[k])
   return jnp.stack([cols[k] for k in ACTION_KEYS], -1)
 
 
 def _separated_pick_place(maps, layout, separation: float, avoid=None, retry_radius: float = 0.0,
-                          k: int = SEPARATION_CANDIDATES, block_push: bool = False):
+                          k: int = SEPARATION_CANDIDATES):
   """{'x0', 'y0', 'x1', 'y1'} of the best (pick, place) pair of cells at least `separation` apart,
   among each map's top-k cells; the best pair of all when none is that far apart. With `avoid`
   (decode's), pairs whose pick or place lies within retry_radius of a tried one are dropped first,
-  unless that drops every pair. block_push (cells in the block frame): then pairs whose env push the
-  env would clip (block_push_inside) are dropped, unless that drops every pair left. Why: on generated
-  subgoals the block-frame F's pick map has a spurious mode at the workspace's corner, a push from
-  there is clipped into one F never meant, and 4 of the 6 episodes with such a push failed
-  (docs/training.md, sessions 18 and 43)."""
+  unless that drops every pair."""
   b, bx, by, _ = maps.shape
   logp = jax.nn.log_softmax(maps.reshape(b, bx * by, 2).astype(jnp.float32), axis=1)
   k = min(k, bx * by)
@@ -375,9 +354,6 @@ def _separated_pick_place(maps, layout, separation: float, avoid=None, retry_rad
     pair = jnp.where(fresh.any((1, 2))[:, None, None] & ~fresh, -jnp.inf, pair)
   far = jnp.linalg.norm(p[:, :, None] - q[:, None, :], axis=-1) >= separation
   pair = jnp.where((far & (pair > -jnp.inf)).any((1, 2))[:, None, None] & ~far, -jnp.inf, pair)
-  if block_push:
-    inside = block_push_inside(p[:, :, None], q[:, None, :], layout)                # [B, k, k]
-    pair = jnp.where((inside & (pair > -jnp.inf)).any((1, 2))[:, None, None] & ~inside, -jnp.inf, pair)
   best = jnp.argmax(pair.reshape(b, -1), -1)
   ip, iq = best // k, best % k
   rows = jnp.arange(b)
