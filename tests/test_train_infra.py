@@ -318,10 +318,10 @@ def test_debias_ema_recovers_the_average_of_the_trained_iterates():
 
 
 def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
-  """bench_train --profile: every XLA op the trace times is an instruction of the compiled module, so
+  """train.profile (bench_train --profile): every XLA op the trace times is an instruction of the compiled module, so
   each gets a kind and a scope from its HLO; a convolution and a matmul are found as such, and the
   kinds' shares of the busy time add up to one."""
-  from experiments import bench_train
+  from cotdiff_jax.train import profile
 
   def loss(w, v, x):
     y = jax.lax.conv_general_dilated(x, w, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
@@ -337,15 +337,15 @@ def test_bench_profile_times_every_op_of_the_update_by_its_kind(tmp_path):
     def as_text(self):
       return compiled.as_text()
 
-  _, prof = bench_train.profile_update(Update(), None, None, str(tmp_path))
+  _, prof = profile.profile_update(Update(), None, None, str(tmp_path))
   assert os.path.exists(prof['trace'])
-  ops = bench_train.hlo_ops(compiled.as_text())
-  timed = bench_train.trace_op_seconds(prof['trace'], ops)
+  ops = profile.hlo_ops(compiled.as_text())
+  timed = profile.trace_op_seconds(prof['trace'], ops)
   assert timed and set(timed) <= set(ops)
   assert {'convolution', 'matmul'} <= set(prof['by_kind'])
   assert all(prof['by_kind'][k]['s_per_step'] > 0 for k in ('convolution', 'matmul'))
   np.testing.assert_allclose(sum(v['share'] for v in prof['by_kind'].values()), 1.0, rtol=1e-9)
-  assert prof['steps'] == bench_train.PROFILE_STEPS and prof['wall_s_per_step'] > 0
+  assert prof['steps'] == profile.PROFILE_STEPS and prof['wall_s_per_step'] > 0
 
 
 def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_path):
@@ -354,7 +354,7 @@ def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_pat
   HLO instruction, keeps a library kernel under its own name, counts device kernels only (not the host
   thunks that launched them), and profile_summary gives each its kind and model scope."""
   import gzip
-  from experiments import bench_train
+  from cotdiff_jax.train import profile
   hlo = textwrap.dedent('''\
       %fused_add (p0: f32[8]) -> f32[8] {
         %p0 = f32[8]{0} parameter(0)
@@ -366,7 +366,7 @@ def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_pat
         ROOT %custom-call.3 = f32[8]{0} custom-call(%loop_add_fusion.1), custom_call_target="__cublas$gemm"
       }
       ''')
-  ops = bench_train.hlo_ops(hlo)
+  ops = profile.hlo_ops(hlo)
   assert ops['loop_add_fusion.1'] == ('elementwise fusion', 'denoise/unet/mid_0')
   assert ops['custom-call.3'][0] == 'matmul'
   meta = [{'ph': 'M', 'name': 'process_name', 'pid': 1, 'args': {'name': '/device:GPU:0'}},
@@ -380,10 +380,10 @@ def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_pat
   path = tmp_path / 'trace.json.gz'
   with gzip.open(path, 'wt') as f:
     json.dump({'traceEvents': events}, f)
-  sec = bench_train.trace_op_seconds(str(path), ops)
+  sec = profile.trace_op_seconds(str(path), ops)
   assert sec.keys() == {'loop_add_fusion.1', 'kernel:nvjet_sm90_tst_128x96', 'custom-call.3'}
   np.testing.assert_allclose(sec['loop_add_fusion.1'], 40e-6)
-  prof = bench_train.profile_summary(sec, ops, steps=2, wall_s=200e-6)
+  prof = profile.profile_summary(sec, ops, steps=2, wall_s=200e-6)
   np.testing.assert_allclose(prof['busy_fraction'], 0.5)
   np.testing.assert_allclose(prof['by_kind']['matmul']['s_per_step'], 30e-6)
   assert set(prof['by_scope']) == {'denoise/unet/mid_0', 'library kernel', 'other'}

@@ -25,7 +25,8 @@ def main(argv=None):
   ap.add_argument('--wall_ms', type=float, help='wall time per profiled step')
   ap.add_argument('--json')
   a = ap.parse_args(argv)
-  from experiments import bench_train, cli
+  from cotdiff_jax.train import profile
+  from experiments import cli
   profiled_by = None
   steps, wall_ms = a.steps, a.wall_ms
   if a.bench:
@@ -40,8 +41,8 @@ def main(argv=None):
   if not steps or not wall_ms:
     sys.exit('give --bench, or --steps and --wall_ms')
   with gzip.open(a.hlo, 'rt') as f:
-    ops = bench_train.hlo_ops(f.read())
-  summary = bench_train.profile_summary(bench_train.trace_op_seconds(a.trace, ops), ops, steps,
+    ops = profile.hlo_ops(f.read())
+  summary = profile.profile_summary(profile.trace_op_seconds(a.trace, ops), ops, steps,
                                         steps * wall_ms * 1e-3)
   print(f'{1e3 * summary["busy_s_per_step"]:.2f} ms busy of {wall_ms:.2f} ms per step, '
         f'{summary["ops_timed"]} ops')
