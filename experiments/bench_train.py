@@ -5,8 +5,8 @@ Examples/s, step time and model FLOPs utilisation of each stage's update on synt
 configured global batch. FLOPs: the compiled update's own count (XLA cost_analysis); peak: a large
 bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) / peak.
 
---profile DIR: after the timed steps, 3 more under jax.profiler (cotdiff_jax/train/profile.py), the trace in
-DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev) beside the compiled update's HLO
+--profile DIR: after the timed steps, 3 more under jax.profiler (cotdiff_jax/train/profile.py), the
+trace in DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev) beside the compiled update's HLO
 (update_hlo.txt.gz, which the trace's op names name), and in the JSON where the update's time
 goes: each XLA op's time per step from the trace, grouped by what the compiled HLO says the op is
 (convolution, matmul, reduction or elementwise fusion, copy, ...), the busy time against the step's wall
@@ -25,7 +25,8 @@ _STEPS = flags.DEFINE_integer('steps', 5, 'timed updates per stage (after one wa
 _STAGES = flags.DEFINE_list('stages', ['align', 'diffusion', 'policy'], 'stages to time')
 _MATMUL = flags.DEFINE_integer('matmul', None, 'peak matmul size (default 8192 on GPU, 1024 on CPU)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
-_PROFILE = flags.DEFINE_string('profile', None, 'trace profile.PROFILE_STEPS more updates per stage into DIR/<stage>/')
+_PROFILE = flags.DEFINE_string('profile', None, 'trace a few more updates per stage into DIR/<stage>/')
+
 
 def _flops(compiled) -> float:
   ca = compiled.cost_analysis()
@@ -103,12 +104,8 @@ def main(argv):
           f'{1e3 * r["step_s"]:8.2f} ms  {r["flops_per_step"] / 1e9:8.2f} GFLOP  MFU {100 * r["mfu"]:5.1f}%  '
           f'(compile {r["compile_s"]:.1f} s)', flush=True)
     if 'profile' in r:
-      pr = r['profile']
-      print(f'  profile: {1e3 * pr["busy_s_per_step"]:.2f} ms busy of {1e3 * pr["wall_s_per_step"]:.2f} ms '
-            f'per step; ' + ', '.join(f'{k} {100 * v["share"]:.0f}%' for k, v in pr['by_kind'].items()),
-            flush=True)
-      print('  by scope: ' + ', '.join(f'{k} {100 * v["share"]:.0f}%' for k, v in pr['by_scope'].items()),
-            flush=True)
+      from cotdiff_jax.train import profile
+      print('\n'.join('  ' + line for line in profile.describe(r['profile'])), flush=True)
     if _JSON.value:  # after every stage, so a run cut short still leaves what it measured
       cli.write_json(_JSON.value, out)
   print(f'on {out["device"]}')

@@ -150,6 +150,20 @@ def profile_summary(op_seconds: dict, ops: dict, steps: int, wall_s: float) -> d
                     share=sec / busy if busy else 0.0) for op, sec in top])
 
 
+def describe(summary: dict) -> list[str]:
+  """profile_summary as printable lines: busy against wall time, the time by kind and by scope, the
+  slowest ops."""
+  lines = [f'{1e3 * summary["busy_s_per_step"]:.2f} ms busy of {1e3 * summary["wall_s_per_step"]:.2f} ms '
+           f'per step, {summary["ops_timed"]} ops']
+  for name in ('by_kind', 'by_scope'):
+    lines.append(name.replace('_', ' ') + ':')
+    lines += [f'  {1e3 * v["s_per_step"]:7.2f} ms  {100 * v["share"]:5.1f}%  {k}' for k, v in summary[name].items()]
+  lines.append('slowest ops:')
+  lines += [f'  {1e3 * t["s_per_step"]:7.2f} ms  {100 * t["share"]:5.1f}%  {t["kind"]:18s} {t["scope"]:40s} '
+            f'{t["op"]}' for t in summary['top_ops']]
+  return lines
+
+
 def profile_update(compiled, st, batch, out_dir: str):
   """PROFILE_STEPS updates under jax.profiler -> (st, profile_summary of them)."""
   import jax

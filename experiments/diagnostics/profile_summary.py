@@ -43,16 +43,8 @@ def main(argv=None):
   with gzip.open(a.hlo, 'rt') as f:
     ops = profile.hlo_ops(f.read())
   summary = profile.profile_summary(profile.trace_op_seconds(a.trace, ops), ops, steps,
-                                        steps * wall_ms * 1e-3)
-  print(f'{1e3 * summary["busy_s_per_step"]:.2f} ms busy of {wall_ms:.2f} ms per step, '
-        f'{summary["ops_timed"]} ops')
-  for name in ('by_kind', 'by_scope'):
-    print(name.replace('_', ' ') + ':')
-    for k, v in summary[name].items():
-      print(f'  {1e3 * v["s_per_step"]:7.2f} ms  {100 * v["share"]:5.1f}%  {k}')
-  print('slowest ops:')
-  for t in summary['top_ops']:
-    print(f'  {1e3 * t["s_per_step"]:7.2f} ms  {100 * t["share"]:5.1f}%  {t["kind"]:18s} {t["scope"]:40s} {t["op"]}')
+                                    steps * wall_ms * 1e-3)
+  print('\n'.join(profile.describe(summary)))
   if a.json:
     cli.write_json(a.json, dict(cli.provenance(), profiled_by=profiled_by, stage=a.stage, profile=summary))
 
