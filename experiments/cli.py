@@ -18,7 +18,13 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs')
 
 
 def define_config(name: str, preset: str = 'tiny'):
-  """Defines --config with the given file's preset as default; returns the flag holder."""
+  """Defines --config with the given file's preset as default; returns the flag holder.
+
+  A command run from the shell defines --config once. The tests import several commands into one
+  process (an xdist worker), each defining it with its own file; absl would refuse the second
+  definition (DuplicateFlagError, depending on which tests share a worker), so the latest one replaces it."""
+  if 'config' in flags.FLAGS:
+    delattr(flags.FLAGS, 'config')
   return config_flags.DEFINE_config_file(
       'config', os.path.join(CONFIG_DIR, f'{name}.py') + f':{preset}',
       f'ConfigDict file and preset (experiments/configs/{name}.py:tiny|gpu); override fields with '
