@@ -1,5 +1,6 @@
 """The models on a TINY config (16x32 images, 2 views, width 32): shapes, padding, gradients, jit/vmap,
 the frame-concat switch, guidance batching, and that S and the forward pass never see the target."""
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -732,3 +733,25 @@ def test_grown_weights_compute_what_the_old_model_did():
                                                             bias=np.zeros(5, np.float32))))
   with pytest.raises(ValueError, match='conv_out'):
     grow.grow_params(fresh, bad, new_cfg.to_dict(), switches)
+
+
+@pytest.mark.parametrize('dtype', [jnp.float32, jnp.bfloat16])
+def test_fused_stem_has_the_conv_stems_parameters_and_function(dtype):
+  # stem_impl='fused' is a speed path for the GPU: it must take the same parameter tree (releases load
+  # into either) and give the same tokens.
+  x = jax.random.uniform(jax.random.PRNGKey(0), (2, 2, 32, 64, 3), minval=-1.0, maxval=1.0)
+  conv = vision.VisionEncoder(32, 8, 1, 2, 2, dtype)
+  fused = vision.VisionEncoder(32, 8, 1, 2, 2, dtype, stem_impl='fused')
+  params = conv.init(jax.random.PRNGKey(1), x)
+  chex.assert_trees_all_equal(params, fused.init(jax.random.PRNGKey(1), x))
+  want = conv.apply(params, x).astype(jnp.float32)
+  got = fused.apply(params, x).astype(jnp.float32)
+  tol = 1e-5 if dtype == jnp.float32 else 3e-2
+  np.testing.assert_allclose(got, want, atol=tol, rtol=tol)
+  assert float(jnp.abs(want).max()) > 0.5  # not a vacuous comparison of zeros
+
+
+def test_unknown_stem_impl_is_refused_by_name():
+  x = jnp.zeros((1, 2, 32, 64, 3))
+  with pytest.raises(ValueError, match='stem_impl'):
+    vision.VisionEncoder(32, 8, 1, 2, 2, stem_impl='im2col').init(jax.random.PRNGKey(0), x)

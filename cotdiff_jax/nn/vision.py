@@ -21,6 +21,11 @@ class VisionEncoder(nn.Module):
   heads: int
   num_views: int
   dtype: jnp.dtype = jnp.float32
+  # 'conv' (lax convolutions) or 'fused': the same parameters and function, the stem as 27 shifted
+  # multiply-adds in one elementwise pass and patchify as one matrix product, since cuDNN runs a
+  # 3-to-12-channel full-resolution conv far below the card's bandwidth (session 43's profile: the stem
+  # and patchify on the prompt's images were 17.5 of a stage-2 step's 84 ms).
+  stem_impl: str = 'conv'
 
   @nn.compact
   def __call__(self, images):
@@ -34,9 +39,16 @@ class VisionEncoder(nn.Module):
     x = layers.to_unit_range(images).reshape(b * v, hh, ww, 3).astype(self.dtype)
     # A small stride-1 conv before patchifying sees edges across patch borders (object outlines matter
     # more here than textures), at little cost.
-    x = nn.Conv(max(self.width // 8, 8), (3, 3), dtype=self.dtype, name='stem')(x)
-    x = nn.gelu(x)
-    x = nn.Conv(self.width, (p, p), strides=(p, p), padding='VALID', dtype=self.dtype, name='patchify')(x)
+    if self.stem_impl == 'fused':
+      x = FusedStem(max(self.width // 8, 8), self.dtype, name='stem')(x)
+      x = nn.gelu(x)
+      x = FusedPatchify(self.width, p, self.dtype, name='patchify')(x)
+    elif self.stem_impl == 'conv':
+      x = nn.Conv(max(self.width // 8, 8), (3, 3), dtype=self.dtype, name='stem')(x)
+      x = nn.gelu(x)
+      x = nn.Conv(self.width, (p, p), strides=(p, p), padding='VALID', dtype=self.dtype, name='patchify')(x)
+    else:
+      raise ValueError(f"stem_impl {self.stem_impl!r} is not one of 'conv', 'fused'")
     h, w = hh // p, ww // p
     x = x.reshape(b, v, h * w, self.width)
     pos = self.param('pos_embed', nn.initializers.normal(0.02), (1, v, h * w, self.width), jnp.float32)
@@ -45,6 +57,50 @@ class VisionEncoder(nn.Module):
     for _ in range(self.depth):
       x = layers.SelfAttentionBlock(self.heads, dtype=self.dtype)(x)
     return nn.LayerNorm(dtype=self.dtype, name='out_norm')(x)
+
+
+STEM_IMPLS = ('conv', 'fused')
+
+
+class FusedStem(nn.Module):
+  """nn.Conv(features, (3, 3), padding SAME)'s parameters and function: [N, H, W, C] -> [N, H, W, F]."""
+  features: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    n, hh, ww, c = x.shape
+    kernel = self.param('kernel', nn.initializers.lecun_normal(), (3, 3, c, self.features), jnp.float32)
+    bias = self.param('bias', nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    # Inputs and weights rounded to the compute dtype as nn.Conv does; the 27-term sum accumulates in
+    # float32 (free: it never leaves the fusion).
+    xp = jnp.pad(x.astype(self.dtype), ((0, 0), (1, 1), (1, 1), (0, 0))).astype(jnp.float32)
+    k = kernel.astype(self.dtype).astype(jnp.float32)
+    out = jnp.broadcast_to(bias.astype(self.dtype).astype(jnp.float32), (n, hh, ww, self.features))
+    for i in range(3):
+      for j in range(3):
+        window = xp[:, i:i + hh, j:j + ww, :]
+        for ch in range(c):
+          out = out + window[..., ch:ch + 1] * k[i, j, ch]
+    return out.astype(self.dtype)
+
+
+class FusedPatchify(nn.Module):
+  """nn.Conv(features, (p, p), strides p, VALID)'s parameters and function as one matrix product."""
+  features: int
+  patch: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    n, hh, ww, c = x.shape
+    p = self.patch
+    kernel = self.param('kernel', nn.initializers.lecun_normal(), (p, p, c, self.features), jnp.float32)
+    bias = self.param('bias', nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    h, w = hh // p, ww // p
+    patches = x.reshape(n, h, p, w, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, h, w, p * p * c)
+    out = patches.astype(self.dtype) @ kernel.reshape(p * p * c, self.features).astype(self.dtype)
+    return out + bias.astype(self.dtype)
 
 
 def patch_grid(height: int, width: int, patch: int) -> tuple[int, int]:
