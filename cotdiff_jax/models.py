@@ -102,7 +102,8 @@ class Planner(nn.Module):
     dt = layers.compute_dtype(c.dtype)
     nv = len(c.views)
     d = c.token_width
-    self.vision = vision.VisionEncoder(d, c.vision.patch, c.vision.depth, c.heads, nv, dt)
+    self.vision = vision.VisionEncoder(d, c.vision.patch, c.vision.depth, c.heads, nv, dt,
+                                       stem_impl=model_option(c, 'vision.stem_impl'))
     self.image_pool = prompt_lib.ImagePool(d, dt)
     self.prompt = prompt_lib.PromptEncoder(c.vocab_size, d, c.prompt.depth, c.heads, c.prompt_len, dt)
     patches = vision.patch_grid(c.height, c.width, c.vision.patch)
@@ -355,7 +356,7 @@ ABSENT_MEANS = {
     'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
-    'abstract.width': 0}
+    'abstract.width': 0, 'vision.stem_impl': 'conv'}
 
 
 def model_option(cfg, dotted: str):

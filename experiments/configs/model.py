@@ -27,7 +27,10 @@ def _base() -> ml_collections.ConfigDict:
   c.dtype = 'float32'            # compute dtype ('float32' or 'bfloat16'); parameters stay float32
   c.token_width = 96             # D: width of V's tokens, prompt tokens and z_align
   c.heads = 4
-  c.vision = ml_collections.ConfigDict(dict(patch=8, depth=1))
+  # vision.stem_impl: how V's stem and patchify run, not what they compute ('conv' or 'fused',
+  # nn/vision.py); a compute choice like dtype, free to differ between a checkpoint and the run that loads
+  # it. An absent key means 'conv'.
+  c.vision = ml_collections.ConfigDict(dict(patch=8, depth=1, stem_impl='conv'))
   # prompt.image_grid (gh, gw): each prompt image also enters as gh x gw pooled patch tokens per view,
   # so a scene image tells where objects go; () = one mean-pooled token per image (the releases made
   # before the key existed; an absent key means ()).
@@ -139,6 +142,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('heads', c.heads, f'[1, 32] dividing token_width={c.token_width}')
   if not 16 <= c.token_width <= 1024:
     bad('token_width', c.token_width, '[16, 1024]')
+  if c.vision.get('stem_impl', 'conv') not in ('conv', 'fused'):
+    bad('vision.stem_impl', c.vision.stem_impl, "'conv' or 'fused'")
   p = c.vision.patch
   if p not in (2, 4, 8, 16):
     bad('vision.patch', p, '2, 4, 8 or 16')
