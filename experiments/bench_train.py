@@ -26,6 +26,9 @@ _STAGES = flags.DEFINE_list('stages', ['align', 'diffusion', 'policy'], 'stages 
 _MATMUL = flags.DEFINE_integer('matmul', None, 'peak matmul size (default 8192 on GPU, 1024 on CPU)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
 _PROFILE = flags.DEFINE_string('profile', None, 'trace a few more updates per stage into DIR/<stage>/')
+_FROZEN = flags.DEFINE_enum('frozen_grads', 'skip', ['skip', 'compute'],
+                            "frozen parts' backward pass: 'skip' (stop_gradient, what training does) or "
+                            "'compute' (the update before session 44, for a side-by-side ratio)")
 
 
 def _flops(compiled) -> float:
@@ -60,10 +63,12 @@ def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None) -> di
   mesh = sharding.make_mesh()
   gb = sharding.global_batch_size(c.per_device_batch, mesh)
   params = stages.init_params(models, jax.random.key(0), stage, c.policy.head)
-  tx = optim.make_optimizer(c.optim, stages.trainable_mask(stage, params, c.diffusion.freeze_align))
+  trainable = stages.trainable_mask(stage, params, c.diffusion.freeze_align)
+  tx = optim.make_optimizer(c.optim, trainable)
   st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
   compute = jnp.bfloat16 if mcfg.dtype == 'bfloat16' else jnp.float32
-  update = state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh)
+  update = state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh,
+                                    trainable=trainable if _FROZEN.value == 'skip' else None)
   batch = sharding.shard_batch(source.SyntheticSource(c.env, 8, 0, 0, gb).batch(0), mesh)
   t = time.perf_counter()
   compiled = update.lower(st, batch).compile()
@@ -77,7 +82,8 @@ def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None) -> di
   jax.block_until_ready(m)
   step_s = (time.perf_counter() - t) / steps
   row = dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
-             flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype)
+             flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype, frozen_grads=_FROZEN.value,
+             stem_impl=mcfg.vision.get('stem_impl', 'conv'))
   if profile_dir:
     from cotdiff_jax.train import profile
     _, row['profile'] = profile.profile_update(compiled, st, batch, os.path.join(profile_dir, stage))

@@ -387,3 +387,27 @@ def test_bench_profile_reads_kernels_inside_cuda_graphs_as_their_hlo_ops(tmp_pat
   np.testing.assert_allclose(prof['busy_fraction'], 0.5)
   np.testing.assert_allclose(prof['by_kind']['matmul']['s_per_step'], 30e-6)
   assert set(prof['by_scope']) == {'denoise/unet/mid_0', 'library kernel', 'other'}
+
+
+def test_frozen_leaves_skip_their_backward_pass_and_the_new_state_is_unchanged():
+  # trainable= puts frozen leaves behind stop_gradient: the trained leaves must move exactly as in the
+  # update that computes every gradient, the frozen ones not at all, and the compiled update must do
+  # fewer FLOPs (the backward pass into the frozen first layer is gone).
+  mask = {'hidden': {'kernel': False, 'bias': False}, 'out': {'kernel': True, 'bias': True}}
+  state, tx = fresh(trainable=mask)
+  full = st.make_update_fn(toy_loss, tx, ema_decay=0.9, jit=False)
+  skip = st.make_update_fn(toy_loss, tx, ema_decay=0.9, jit=False, trainable=mask)
+  a, b = state, jax.tree.map(jnp.copy, state)
+  for t in range(5):
+    a, ma = jax.jit(full)(a, toy_batch(seed=t))
+    b, mb = jax.jit(skip)(b, toy_batch(seed=t))
+  assert_trees_close(a.params, b.params, atol=1e-6)
+  assert_trees_close(b.params['hidden'], state.params['hidden'])
+  assert not np.allclose(host(b.params['out']['kernel']), host(state.params['out']['kernel']))
+  np.testing.assert_allclose(float(ma['loss']), float(mb['loss']), rtol=1e-6)
+
+  def flops(fn):
+    cost = jax.jit(fn).lower(state, toy_batch()).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return cost['flops']
+  assert flops(skip) < flops(full)

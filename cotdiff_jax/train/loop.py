@@ -253,7 +253,8 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
   hooks = list(hooks) + (list(make_hooks(models, source, log_dir)) if make_hooks else [])
   compute = jnp.bfloat16 if model_cfg.dtype == 'bfloat16' else jnp.float32
   update = state_lib.make_update_fn(stages.make_loss(stage, models, c), optimizer,
-                                    stages.ema_decay(stage, c), compute, optim.make_schedule(c.optim), mesh)
+                                    stages.ema_decay(stage, c), compute, optim.make_schedule(c.optim), mesh,
+                                    trainable=trainable)
   end = c.steps if stop_at is None else min(c.steps, stop_at)
   writer = logging_lib.MetricsWriter(log_dir, total_steps=c.steps, start_step=start, desc=stage,
                                      progress=progress)

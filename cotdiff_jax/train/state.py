@@ -91,8 +91,15 @@ def ema_decay_at(step, ema_decay: float):
 
 def make_update_fn(loss_fn: LossFn, optimizer: optax.GradientTransformation, ema_decay: float = 0.999,
                    compute_dtype=jnp.float32, schedule: optax.Schedule | None = None, mesh=None,
-                   jit: bool = True):
+                   jit: bool = True, trainable: Any = None):
   """Returns update(state, batch) -> (state, metrics), jitted with the state donated.
+
+  trainable: the optimizer's pytree of bools (optim.make_optimizer); leaves marked False enter the loss
+  through stop_gradient, so their gradients are zeros that cost nothing. Without it XLA computes the
+  whole backward pass of frozen parts, which the optimizer then drops: stage 2's frozen V on the
+  prompt's 4,096 images a step, S and D (session 43's profile). The trained leaves' gradients, the loss
+  and so the new state are the same either way; grad_norm then covers the trained leaves only (what
+  clipping sees).
 
   metrics: loss, grad_norm (before clipping), loss_finite, grads_finite, all_finite, lr (when a
   schedule is given) and every entry of the loss's aux dict.
@@ -103,6 +110,8 @@ def make_update_fn(loss_fn: LossFn, optimizer: optax.GradientTransformation, ema
   compute_dtype = jnp.dtype(compute_dtype)
 
   def objective(params, batch, rng):
+    if trainable is not None:
+      params = jax.tree.map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
     loss, aux = loss_fn(cast_floating(params, compute_dtype), batch, rng)
     return jnp.asarray(loss, jnp.float32), aux
 
