@@ -120,7 +120,8 @@ class Planner(nn.Module):
                           align_grid=patches if model_option(c, 'unet.spatial_align') else (),
                           attn_pos=bool(model_option(c, 'unet.attn_pos')),
                           scene_concat=scene_concat_of(c),
-                          start_concat=bool(model_option(c, 'unet.start_concat')))
+                          start_concat=bool(model_option(c, 'unet.start_concat')),
+                          attn_impl=model_option(c, 'unet.attn_impl'))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -356,7 +357,7 @@ ABSENT_MEANS = {
     'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
-    'abstract.width': 0, 'vision.stem_impl': 'conv'}
+    'abstract.width': 0, 'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
 
 
 def model_option(cfg, dotted: str):

@@ -1,6 +1,7 @@
 """The models on a TINY config (16x32 images, 2 views, width 32): shapes, padding, gradients, jit/vmap,
 the frame-concat switch, guidance batching, and that S and the forward pass never see the target."""
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -755,3 +756,17 @@ def test_unknown_stem_impl_is_refused_by_name():
   x = jnp.zeros((1, 2, 32, 64, 3))
   with pytest.raises(ValueError, match='stem_impl'):
     vision.VisionEncoder(32, 8, 1, 2, 2, stem_impl='im2col').init(jax.random.PRNGKey(0), x)
+
+
+@pytest.mark.parametrize('head_width', [12, 16, 20])
+def test_padded_fused_attention_matches_flax_attention(head_width):
+  # attn_impl='cudnn' pads E's 12- and 20-wide heads to multiples of 8 for cuDNN's fused kernel. On the
+  # CPU the same padded call runs through XLA, which checks the padding and the scale against flax.
+  r = np.random.default_rng(0)
+  q, k, v = (jnp.asarray(r.normal(size=(2, n, 3, head_width)), jnp.float32) for n in (7, 9, 9))
+  mask = jnp.asarray(r.random((2, 1, 1, 9)) > 0.3).at[:, :, :, 0].set(True)
+  want = nn.dot_product_attention(q, k, v, mask=mask)
+  got = layers.fused_attention(q, k, v, mask=mask, implementation=None)
+  np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+  with pytest.raises(ValueError, match='attention implementation'):
+    layers.attention_fn('flash')

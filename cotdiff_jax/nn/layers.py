@@ -25,6 +25,36 @@ def attention_mask(key_mask):
   return key_mask[:, None, None, :]
 
 
+# How attention runs, not what it computes: 'xla' (flax's dot_product_attention: the score array is
+# materialised and softmaxed in separate kernels, 10 of a stage-2 step's 84 ms in session 43's profile) or
+# 'cudnn' (jax.nn.dot_product_attention's fused kernel; GPU and bf16 only).
+ATTN_IMPLS = ('xla', 'cudnn')
+
+
+def fused_attention(query, key, value, mask=None, implementation: str | None = 'cudnn'):
+  """flax attention_fn through jax.nn.dot_product_attention: [B, T, N, H] -> [B, T, N, H].
+
+  cuDNN wants head widths in multiples of 8 and E's are 12 and 20, so heads are zero-padded to the next
+  multiple: zeros add nothing to q.k, and the padded value columns are cut off again. The scale stays
+  1/sqrt(H) of the real width."""
+  h = query.shape[-1]
+  pad = -h % 8
+  if pad:
+    widths = [(0, 0)] * (query.ndim - 1) + [(0, pad)]
+    query, key, value = (jnp.pad(t, widths) for t in (query, key, value))
+  out = jax.nn.dot_product_attention(query, key, value, mask=mask, scale=1.0 / math.sqrt(h),
+                                     implementation=implementation)
+  return out[..., :h]
+
+
+def attention_fn(impl: str):
+  if impl == 'xla':
+    return nn.dot_product_attention
+  if impl == 'cudnn':
+    return fused_attention
+  raise ValueError(f'attention implementation {impl!r} is not one of {ATTN_IMPLS}')
+
+
 def sinusoidal_embedding(t, dim: int, max_period: float = 10000.0):
   """f32 [B, dim] sinusoidal features of (possibly non-integer) timesteps t [B]."""
   half = dim // 2
@@ -62,13 +92,15 @@ class SelfAttentionBlock(nn.Module):
   heads: int
   mlp_ratio: int = 4
   dtype: jnp.dtype = jnp.float32
+  attn_impl: str = 'xla'
 
   @nn.compact
   def __call__(self, x, key_mask=None):
     d = x.shape[-1]
     mask = None if key_mask is None else attention_mask(key_mask)
     h = nn.LayerNorm(dtype=self.dtype)(x)
-    x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads, dtype=self.dtype)(h, h, mask=mask)
+    x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads, dtype=self.dtype,
+                                            attention_fn=attention_fn(self.attn_impl))(h, h, mask=mask)
     h = nn.LayerNorm(dtype=self.dtype)(x)
     return x + Mlp(d * self.mlp_ratio, d, self.dtype)(h)
 
@@ -78,6 +110,7 @@ class CrossAttentionBlock(nn.Module):
   heads: int
   mlp_ratio: int = 4
   dtype: jnp.dtype = jnp.float32
+  attn_impl: str = 'xla'
 
   @nn.compact
   def __call__(self, q, kv, key_mask=None):
@@ -86,7 +119,8 @@ class CrossAttentionBlock(nn.Module):
     hq = nn.LayerNorm(dtype=self.dtype)(q)
     hk = nn.LayerNorm(dtype=self.dtype)(kv)
     q = q + nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=d, out_features=d,
-                                            dtype=self.dtype)(hq, hk, mask=mask)
+                                            dtype=self.dtype,
+                                            attention_fn=attention_fn(self.attn_impl))(hq, hk, mask=mask)
     h = nn.LayerNorm(dtype=self.dtype)(q)
     return q + Mlp(d * self.mlp_ratio, d, self.dtype)(h)
 

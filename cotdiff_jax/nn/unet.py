@@ -103,6 +103,7 @@ class AttnBlock(nn.Module):
   num_views: int
   dtype: jnp.dtype = jnp.float32
   pos: bool = False
+  attn_impl: str = 'xla'      # layers.ATTN_IMPLS: how attention runs, not what it computes
 
   @nn.compact
   def __call__(self, x, context, context_mask):
@@ -115,8 +116,9 @@ class AttnBlock(nn.Module):
       code = jnp.concatenate([jnp.tile(code, (self.num_views, 1)), view], -1)      # [V*h*w, 4F+V]
       tok = tok + nn.Dense(c, dtype=self.dtype, kernel_init=nn.initializers.zeros, name='pos_in')(
           code.astype(self.dtype))[None]
-    tok = layers.SelfAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok)
-    tok = layers.CrossAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype)(tok, context, context_mask)
+    tok = layers.SelfAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype, attn_impl=self.attn_impl)(tok)
+    tok = layers.CrossAttentionBlock(self.heads, mlp_ratio=2, dtype=self.dtype,
+                                     attn_impl=self.attn_impl)(tok, context, context_mask)
     return tok.reshape(bv, h, w, c)
 
 
@@ -150,6 +152,7 @@ class UNet(nn.Module):
   attn_pos: bool = False      # attention tokens know their pixel's position (AttnBlock.pos)
   scene_concat: bool = False  # the goal scene's planes [B, V, H, W, SCENE_CHANNELS] join the input
   start_concat: bool = False  # x_0 [B, V, H, W, START_CHANNELS] joins the input, after the scene
+  attn_impl: str = 'xla'      # AttnBlock.attn_impl
 
   @nn.compact
   def __call__(self, x_t, t, cond_frame, context, context_mask, direction, drop_frame, spatial=None,
@@ -189,7 +192,7 @@ class UNet(nn.Module):
     ctx_mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask], 1)
 
     def attn(x, name):
-      return AttnBlock(self.heads, v, self.dtype, pos=self.attn_pos, name=name)(x, ctx, ctx_mask)
+      return AttnBlock(self.heads, v, self.dtype, pos=self.attn_pos, attn_impl=self.attn_impl, name=name)(x, ctx, ctx_mask)
 
     h = nn.Conv(self.base, (3, 3), dtype=self.dtype, name='conv_in')(h)
     grid = None

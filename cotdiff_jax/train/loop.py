@@ -102,7 +102,7 @@ def _env_without_version(meta: dict) -> dict:
 
 def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
   """meta without the model fields a continued run may change, since the weights' shapes do not depend
-  on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU), vision.stem_impl and the heads' push_target (what
+  on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU), vision.stem_impl, unet.attn_impl and the heads' push_target (what
   the push targets mean: a spatula-frame release may go on with block-frame targets) and
   unet.start_concat_words (which episodes show E x_0: a gate on an input, not a parameter); with
   other_variant (init_from_other_variant) also diffusion.cond_dropout, which the stage-2 variant sets
@@ -114,6 +114,7 @@ def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
     model['vision'].pop('stem_impl', None)
   if isinstance(model.get('unet'), dict):
     model['unet'].pop('start_concat_words', None)
+    model['unet'].pop('attn_impl', None)
   for head in ('policy', 'abstract'):
     if isinstance(model.get(head), dict):
       model[head].pop('push_target', None)

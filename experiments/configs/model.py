@@ -42,6 +42,9 @@ def _base() -> ml_collections.ConfigDict:
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
       # key (configs saved before it existed) means False.
       spatial_align=False,
+      # attn_impl: how E's attention runs, not what it computes ('xla', or 'cudnn': jax's fused kernel,
+      # GPU and bf16 only; nn/layers.py); free to differ between a checkpoint and the run that loads it.
+      attn_impl='xla',
       # attn_pos: E's attention tokens get their pixel's position (nn/unet.py says why); an absent key
       # (configs saved before it existed) means False.
       attn_pos=False,
@@ -142,6 +145,10 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('heads', c.heads, f'[1, 32] dividing token_width={c.token_width}')
   if not 16 <= c.token_width <= 1024:
     bad('token_width', c.token_width, '[16, 1024]')
+  if c.unet.get('attn_impl', 'xla') not in ('xla', 'cudnn'):
+    bad('unet.attn_impl', c.unet.attn_impl, "'xla' or 'cudnn'")
+  if c.unet.get('attn_impl', 'xla') == 'cudnn' and c.dtype != 'bfloat16':
+    bad('unet.attn_impl', c.unet.attn_impl, "'xla' unless dtype='bfloat16' (cuDNN's fused kernel is bf16 only)")
   if c.vision.get('stem_impl', 'conv') not in ('conv', 'fused'):
     bad('vision.stem_impl', c.vision.stem_impl, "'conv' or 'fused'")
   p = c.vision.patch
