@@ -1,0 +1,32 @@
+# One device call: stage 2's update at the gpu preset under each parameter-compatible speed-up, one
+# bench_train process per variant, one after another on the same card (ratios side by side):
+#   before      the update before session 44 (every gradient computed, frozen ones dropped)
+#   skip        frozen parts behind stop_gradient (the default since session 44)
+#   stem        skip + V's fused stem and patchify (model.vision.stem_impl=fused)
+#   attn        skip + E's attention through cuDNN's fused kernel (model.unet.attn_impl=cudnn)
+#   both        skip + stem + attn
+# usage: bash experiments/device/bench_speedups.sh SECONDS [BATCH] ["VARIANTS"]   (default 256, all five)
+T0=$(date +%s); CALL=${1:-450}; B=${2:-256}; VARIANTS=${3:-"before skip stem attn both"}
+source experiments/device/setup.sh; mkdir -p .state
+left() { echo $(( CALL - ($(date +%s) - T0) )); }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee $OUT/gpu.txt
+flags_of() {
+  case $1 in
+    before) echo "--frozen_grads compute";;
+    skip) echo "";;
+    stem) echo "--config.model.vision.stem_impl=fused";;
+    attn) echo "--config.model.unet.attn_impl=cudnn";;
+    both) echo "--config.model.vision.stem_impl=fused --config.model.unet.attn_impl=cudnn";;
+    *) echo "unknown variant $1" >&2; return 1;;
+  esac
+}
+N=$(echo $VARIANTS | wc -w)
+for v in $VARIANTS; do
+  F=$(flags_of $v) || exit 2
+  L=$(( ($(left) - 15) / N )); N=$(( N - 1 )); [ $L -lt 45 ] && { echo "no time left for $v"; break; }
+  timeout $L python3 -u -m experiments.bench_train --config=experiments/configs/train.py:gpu \
+    --config.per_device_batch=$B --stages diffusion --steps 10 $F --json $OUT/speedup_$v.json \
+    > .state/speedup_$v.log 2>&1
+  echo "$v rc=$? at $(( $(date +%s) - T0 )) s"; xla_quiet .state/speedup_$v.log | grep -E "diffusion|Error|error" | tail -3 | cut -c1-250
+done
+cat .state/speedup_*.log > $OUT/speedup_logs.txt; echo "call took $(( $(date +%s) - T0 )) s"
