@@ -1,0 +1,15 @@
+# Session 44: the SuSIE-style twin of session 28's tiny reasoning continuation (CPU).
+set -e
+for T in same_shape pick_in_order_then_restore same_texture manipulate_old_neighbor; do
+  [ -d data/${T}_tiny_train ] || python -m experiments.generate_data --task $T --episodes 256 --seed 0 --out data/${T}_tiny_train \
+    --config.env.height=32 --config.env.width=64 --config.batch_size=32
+done
+mkdir -p runs/s22_rsn
+[ -d runs/s22_rsn/diffusion ] || { mkdir -p runs/s22_rsn/diffusion; git archive 7452e26 releases/cpu_tiny_reasoning/diffusion | tar -x -C runs/s22_rsn/diffusion --strip-components=3; }
+python -m experiments.train_all --config.workdir=runs/rsn_susie --config.data.source=dataset \
+  "--config.data.dirs=('data/same_shape_tiny_train','data/pick_in_order_then_restore_tiny_train','data/same_texture_tiny_train','data/manipulate_old_neighbor_tiny_train')" \
+  --stages susie --stage_steps susie=1500 "--config.model.prompt.image_grid=(2,4)" \
+  --config.model.unet.spatial_align=True --config.init_from=runs/s22_rsn/diffusion --config.init_from_other_variant=True \
+  --resume --export runs/rsn_susie_release --noprogress
+cp -r releases/cpu_tiny_reasoning/policy runs/rsn_susie_release/
+echo TRAINED
