@@ -192,7 +192,8 @@ class UNet(nn.Module):
     ctx_mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask], 1)
 
     def attn(x, name):
-      return AttnBlock(self.heads, v, self.dtype, pos=self.attn_pos, attn_impl=self.attn_impl, name=name)(x, ctx, ctx_mask)
+      return AttnBlock(self.heads, v, self.dtype, pos=self.attn_pos, attn_impl=self.attn_impl,
+                       name=name)(x, ctx, ctx_mask)
 
     h = nn.Conv(self.base, (3, 3), dtype=self.dtype, name='conv_in')(h)
     grid = None

@@ -14,6 +14,9 @@ import jax.numpy as jnp
 from cotdiff_jax.nn import layers
 
 
+STEM_IMPLS = ('conv', 'fused')   # VisionEncoder.stem_impl
+
+
 class VisionEncoder(nn.Module):
   width: int
   patch: int
@@ -48,7 +51,7 @@ class VisionEncoder(nn.Module):
       x = nn.gelu(x)
       x = nn.Conv(self.width, (p, p), strides=(p, p), padding='VALID', dtype=self.dtype, name='patchify')(x)
     else:
-      raise ValueError(f"stem_impl {self.stem_impl!r} is not one of 'conv', 'fused'")
+      raise ValueError(f'stem_impl {self.stem_impl!r} is not one of {STEM_IMPLS}')
     h, w = hh // p, ww // p
     x = x.reshape(b, v, h * w, self.width)
     pos = self.param('pos_embed', nn.initializers.normal(0.02), (1, v, h * w, self.width), jnp.float32)
@@ -57,9 +60,6 @@ class VisionEncoder(nn.Module):
     for _ in range(self.depth):
       x = layers.SelfAttentionBlock(self.heads, dtype=self.dtype)(x)
     return nn.LayerNorm(dtype=self.dtype, name='out_norm')(x)
-
-
-STEM_IMPLS = ('conv', 'fused')
 
 
 class FusedStem(nn.Module):
@@ -79,9 +79,7 @@ class FusedStem(nn.Module):
     out = jnp.broadcast_to(bias.astype(self.dtype).astype(jnp.float32), (n, hh, ww, self.features))
     for i in range(3):
       for j in range(3):
-        window = xp[:, i:i + hh, j:j + ww, :]
-        for ch in range(c):
-          out = out + window[..., ch:ch + 1] * k[i, j, ch]
+        out = out + (xp[:, i:i + hh, j:j + ww, :, None] * k[i, j]).sum(-2)
     return out.astype(self.dtype)
 
 

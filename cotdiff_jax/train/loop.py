@@ -34,8 +34,8 @@ STAGE1_FIELDS = (
     'stage', 'env_config.version', 'env_config.views', 'env_config.height', 'env_config.width',
     'env_config.prompt_len', 'model_config.views', 'model_config.height', 'model_config.width',
     'model_config.prompt_len', 'model_config.vocab_size', 'model_config.token_width',
-    'model_config.heads', 'model_config.vision.patch', 'model_config.vision.depth', 'model_config.prompt', 'model_config.align',
-    'model_config.mask_head')
+    'model_config.heads', 'model_config.vision.patch', 'model_config.vision.depth',
+    'model_config.prompt', 'model_config.align', 'model_config.mask_head')
 # What a checkpoint must share with the run that resumes it.
 RESUME_FIELDS = ('stage', 'model_config', 'env_config_hash', 'global_batch', 'train_config.data',
                  'train_config.optim', 'train_config.seed', 'policy_head')
@@ -102,7 +102,8 @@ def _env_without_version(meta: dict) -> dict:
 
 def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
   """meta without the model fields a continued run may change, since the weights' shapes do not depend
-  on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU), vision.stem_impl, unet.attn_impl and the heads' push_target (what
+  on them: the compute dtype (a bf16 GPU run goes on in fp32 on a CPU), vision.stem_impl and
+  unet.attn_impl (how V's stem and E's attention run, not what they compute), the heads' push_target (what
   the push targets mean: a spatula-frame release may go on with block-frame targets) and
   unet.start_concat_words (which episodes show E x_0: a gate on an input, not a parameter); with
   other_variant (init_from_other_variant) also diffusion.cond_dropout, which the stage-2 variant sets

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from cotdiff_jax.nn.layers import ATTN_IMPLS
+from cotdiff_jax.nn.vision import STEM_IMPLS
 from envs.tabletop import prompts
 
 PRESETS = ('tiny', 'gpu', 'default')
@@ -145,12 +147,13 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('heads', c.heads, f'[1, 32] dividing token_width={c.token_width}')
   if not 16 <= c.token_width <= 1024:
     bad('token_width', c.token_width, '[16, 1024]')
-  if c.unet.get('attn_impl', 'xla') not in ('xla', 'cudnn'):
-    bad('unet.attn_impl', c.unet.attn_impl, "'xla' or 'cudnn'")
-  if c.unet.get('attn_impl', 'xla') == 'cudnn' and c.dtype != 'bfloat16':
-    bad('unet.attn_impl', c.unet.attn_impl, "'xla' unless dtype='bfloat16' (cuDNN's fused kernel is bf16 only)")
-  if c.vision.get('stem_impl', 'conv') not in ('conv', 'fused'):
-    bad('vision.stem_impl', c.vision.stem_impl, "'conv' or 'fused'")
+  attn_impl = c.unet.get('attn_impl', 'xla')
+  if attn_impl not in ATTN_IMPLS:
+    bad('unet.attn_impl', attn_impl, ' or '.join(map(repr, ATTN_IMPLS)))
+  if attn_impl == 'cudnn' and c.dtype != 'bfloat16':
+    bad('unet.attn_impl', attn_impl, "'xla' unless dtype='bfloat16' (cuDNN's fused kernel is bf16 only)")
+  if c.vision.get('stem_impl', 'conv') not in STEM_IMPLS:
+    bad('vision.stem_impl', c.vision.stem_impl, ' or '.join(map(repr, STEM_IMPLS)))
   p = c.vision.patch
   if p not in (2, 4, 8, 16):
     bad('vision.patch', p, '2, 4, 8 or 16')
