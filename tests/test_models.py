@@ -770,3 +770,18 @@ def test_padded_fused_attention_matches_flax_attention(head_width):
   np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
   with pytest.raises(ValueError, match='attention implementation'):
     layers.attention_fn('flash')
+
+
+def test_fused_attention_hands_cudnn_a_mask_of_full_sequence_shape(monkeypatch):
+  # cuDNN's layout check (run only on a GPU) refuses a mask broadcast along Tq or Tk, and flax hands
+  # attention_fn [B, 1, 1, Tk] key masks; the H200 bench of session 45 failed on exactly that.
+  seen = {}
+
+  def record(query, key, value, mask=None, **kw):
+    seen['mask'] = mask.shape
+    return jnp.zeros(query.shape, query.dtype)
+
+  monkeypatch.setattr(jax.nn, 'dot_product_attention', record)
+  q, k = jnp.zeros((2, 289, 3, 12)), jnp.zeros((2, 7, 3, 12))
+  layers.fused_attention(q, k, k, mask=jnp.ones((2, 1, 1, 7), bool))
+  assert seen['mask'] == (2, 1, 289, 7)

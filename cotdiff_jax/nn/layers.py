@@ -36,8 +36,11 @@ def fused_attention(query, key, value, mask=None, implementation: str | None = '
 
   cuDNN wants head widths in multiples of 8 and E's are 12 and 20, so heads are zero-padded to the next
   multiple: zeros add nothing to q.k, and the padded value columns are cut off again. The scale stays
-  1/sqrt(H) of the real width."""
+  1/sqrt(H) of the real width. cuDNN's layout check also refuses a mask broadcast along the query or key
+  axis (flax hands over [B, 1, 1, Tk] key masks), so the mask is spelled out to [B, N|1, Tq, Tk]."""
   h = query.shape[-1]
+  if mask is not None:
+    mask = jnp.broadcast_to(mask, mask.shape[:2] + (query.shape[1], key.shape[1]))
   pad = -h % 8
   if pad:
     widths = [(0, 0)] * (query.ndim - 1) + [(0, pad)]
