@@ -763,25 +763,30 @@ def test_padded_fused_attention_matches_flax_attention(head_width):
   # attn_impl='cudnn' pads E's 12- and 20-wide heads to multiples of 8 for cuDNN's fused kernel. On the
   # CPU the same padded call runs through XLA, which checks the padding and the scale against flax.
   r = np.random.default_rng(0)
-  q, k, v = (jnp.asarray(r.normal(size=(2, n, 3, head_width)), jnp.float32) for n in (7, 9, 9))
-  mask = jnp.asarray(r.random((2, 1, 1, 9)) > 0.3).at[:, :, :, 0].set(True)
-  want = nn.dot_product_attention(q, k, v, mask=mask)
-  got = layers.fused_attention(q, k, v, mask=mask, implementation=None)
-  np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+  # Odd and even query and key lengths: odd ones are padded to even for cuDNN's masked training path.
+  for tq, tk in ((7, 9), (8, 9), (7, 10), (8, 10)):
+    q, k, v = (jnp.asarray(r.normal(size=(2, n, 3, head_width)), jnp.float32) for n in (tq, tk, tk))
+    mask = jnp.asarray(r.random((2, 1, 1, tk)) > 0.3).at[:, :, :, 0].set(True)
+    for m in (mask, None):
+      want = nn.dot_product_attention(q, k, v, mask=m)
+      got = layers.fused_attention(q, k, v, mask=m, implementation=None)
+      np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
   with pytest.raises(ValueError, match='attention implementation'):
     layers.attention_fn('flash')
 
 
-def test_fused_attention_hands_cudnn_a_mask_of_full_sequence_shape(monkeypatch):
-  # cuDNN's layout check (run only on a GPU) refuses a mask broadcast along Tq or Tk, and flax hands
-  # attention_fn [B, 1, 1, Tk] key masks; the H200 bench of session 45 failed on exactly that.
+def test_fused_attention_hands_cudnn_shapes_it_accepts(monkeypatch):
+  # cuDNN's checks (run only on a GPU) refuse a mask broadcast along Tq or Tk (flax hands attention_fn
+  # [B, 1, 1, Tk] key masks) and, when training with a mask, odd sequence lengths; the H200 bench of
+  # session 45 failed on each in turn.
   seen = {}
 
   def record(query, key, value, mask=None, **kw):
-    seen['mask'] = mask.shape
+    seen.update(q=query.shape, k=key.shape, mask=mask.shape)
     return jnp.zeros(query.shape, query.dtype)
 
   monkeypatch.setattr(jax.nn, 'dot_product_attention', record)
   q, k = jnp.zeros((2, 289, 3, 12)), jnp.zeros((2, 7, 3, 12))
-  layers.fused_attention(q, k, k, mask=jnp.ones((2, 1, 1, 7), bool))
-  assert seen['mask'] == (2, 1, 289, 7)
+  out = layers.fused_attention(q, k, k, mask=jnp.ones((2, 1, 1, 7), bool))
+  assert seen == dict(q=(2, 290, 3, 16), k=(2, 8, 3, 16), mask=(2, 1, 290, 8))
+  assert out.shape == q.shape

@@ -34,20 +34,26 @@ ATTN_IMPLS = ('xla', 'cudnn')
 def fused_attention(query, key, value, mask=None, implementation: str | None = 'cudnn'):
   """flax attention_fn through jax.nn.dot_product_attention: [B, T, N, H] -> [B, T, N, H].
 
-  cuDNN wants head widths in multiples of 8 and E's are 12 and 20, so heads are zero-padded to the next
-  multiple: zeros add nothing to q.k, and the padded value columns are cut off again. The scale stays
-  1/sqrt(H) of the real width. cuDNN's layout check also refuses a mask broadcast along the query or key
-  axis (flax hands over [B, 1, 1, Tk] key masks), so the mask is spelled out to [B, N|1, Tq, Tk]."""
-  h = query.shape[-1]
-  if mask is not None:
-    mask = jnp.broadcast_to(mask, mask.shape[:2] + (query.shape[1], key.shape[1]))
-  pad = -h % 8
-  if pad:
-    widths = [(0, 0)] * (query.ndim - 1) + [(0, pad)]
-    query, key, value = (jnp.pad(t, widths) for t in (query, key, value))
+  Three cuDNN limits are padded around, each so that the real outputs are unchanged:
+  - head widths must be multiples of 8 (E's are 12 and 20): heads get zero columns, which add nothing to
+    q.k and are cut off the values again; the scale stays 1/sqrt(H) of the real width;
+  - a mask must not be broadcast along the query or key axis (flax hands over [B, 1, 1, Tk] key masks):
+    it is spelled out to [B, N|1, Tq, Tk];
+  - training with a mask needs even sequence lengths (E's keys are 256 image tokens plus 33 context
+    tokens): an odd key axis gets one masked-out key, an odd query axis one extra row that is cut off."""
+  b, t, _, h = query.shape
+  s = key.shape[1]
+  if mask is None:
+    mask = jnp.ones((b, 1, t, s), bool)
+  mask = jnp.broadcast_to(mask, mask.shape[:2] + (t, s))
+  pad_t, pad_s, pad_h = t % 2, s % 2, -h % 8
+  query = jnp.pad(query, [(0, 0), (0, pad_t), (0, 0), (0, pad_h)])
+  key, value = (jnp.pad(x, [(0, 0), (0, pad_s), (0, 0), (0, pad_h)]) for x in (key, value))
+  mask = jnp.pad(mask, [(0, 0), (0, 0), (0, 0), (0, pad_s)], constant_values=False)
+  mask = jnp.pad(mask, [(0, 0), (0, 0), (0, pad_t), (0, 0)], mode='edge')
   out = jax.nn.dot_product_attention(query, key, value, mask=mask, scale=1.0 / math.sqrt(h),
                                      implementation=implementation)
-  return out[..., :h]
+  return out[:, :t, :, :h]
 
 
 def attention_fn(impl: str):
