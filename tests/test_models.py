@@ -782,7 +782,7 @@ def test_fused_attention_hands_cudnn_shapes_it_accepts(monkeypatch):
   seen = {}
 
   def record(query, key, value, mask=None, **kw):
-    seen.update(q=query.shape, k=key.shape, mask=mask.shape)
+    seen.update(q=query.shape, k=key.shape, mask=None if mask is None else mask.shape)
     return jnp.zeros(query.shape, query.dtype)
 
   monkeypatch.setattr(jax.nn, 'dot_product_attention', record)
@@ -790,3 +790,5 @@ def test_fused_attention_hands_cudnn_shapes_it_accepts(monkeypatch):
   out = layers.fused_attention(q, k, k, mask=jnp.ones((2, 1, 1, 7), bool))
   assert seen == dict(q=(2, 290, 3, 16), k=(2, 8, 3, 16), mask=(2, 1, 290, 8))
   assert out.shape == q.shape
+  layers.fused_attention(q, k, k)   # unmasked, cuDNN takes odd lengths: only the heads are padded
+  assert seen == dict(q=(2, 289, 3, 16), k=(2, 7, 3, 16), mask=None)

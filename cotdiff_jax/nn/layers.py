@@ -41,16 +41,17 @@ def fused_attention(query, key, value, mask=None, implementation: str | None = '
     it is spelled out to [B, N|1, Tq, Tk];
   - training with a mask needs even sequence lengths (E's keys are 256 image tokens plus 33 context
     tokens): an odd key axis gets one masked-out key, an odd query axis one extra row that is cut off."""
-  b, t, _, h = query.shape
+  _, t, _, h = query.shape
   s = key.shape[1]
-  if mask is None:
-    mask = jnp.ones((b, 1, t, s), bool)
-  mask = jnp.broadcast_to(mask, mask.shape[:2] + (t, s))
-  pad_t, pad_s, pad_h = t % 2, s % 2, -h % 8
+  # Only the masked path needs even lengths, and there a padded key can be masked out.
+  pad_t, pad_s = (t % 2, s % 2) if mask is not None else (0, 0)
+  pad_h = -h % 8
   query = jnp.pad(query, [(0, 0), (0, pad_t), (0, 0), (0, pad_h)])
   key, value = (jnp.pad(x, [(0, 0), (0, pad_s), (0, 0), (0, pad_h)]) for x in (key, value))
-  mask = jnp.pad(mask, [(0, 0), (0, 0), (0, 0), (0, pad_s)], constant_values=False)
-  mask = jnp.pad(mask, [(0, 0), (0, 0), (0, pad_t), (0, 0)], mode='edge')
+  if mask is not None:
+    mask = jnp.broadcast_to(mask, mask.shape[:2] + (t, s))
+    mask = jnp.pad(mask, [(0, 0), (0, 0), (0, 0), (0, pad_s)], constant_values=False)
+    mask = jnp.pad(mask, [(0, 0), (0, 0), (0, pad_t), (0, 0)], mode='edge')
   out = jax.nn.dot_product_attention(query, key, value, mask=mask, scale=1.0 / math.sqrt(h),
                                      implementation=implementation)
   return out[:, :t, :, :h]
