@@ -23,7 +23,9 @@ flags_of() {
 N=$(echo $VARIANTS | wc -w)
 for v in $VARIANTS; do
   F=$(flags_of $v) || exit 2
-  L=$(( ($(left) - 15) / N )); N=$(( N - 1 )); [ $L -lt 45 ] && { echo "no time left for $v"; break; }
+  # Each later variant keeps 100 s in reserve and an early one may use the rest: compiles range from
+  # 71 s (skip) to 190 s (before) on a fresh H200 (session 45), so an even split starved the slow ones.
+  N=$(( N - 1 )); L=$(( $(left) - 15 - 100 * N )); [ $L -lt 45 ] && { echo "no time left for $v"; break; }
   timeout $L python3 -u -m experiments.bench_train --config=experiments/configs/train.py:gpu \
     --config.per_device_batch=$B --stages diffusion --steps 10 $F --json $OUT/speedup_$v.json \
     > .state/speedup_$v.log 2>&1
