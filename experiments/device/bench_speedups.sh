@@ -5,8 +5,11 @@
 #   stem        skip + V's fused stem and patchify (model.vision.stem_impl=fused)
 #   attn        skip + E's attention through cuDNN's fused kernel (model.unet.attn_impl=cudnn)
 #   both        skip + stem + attn
-# usage: bash experiments/device/bench_speedups.sh SECONDS [BATCH] ["VARIANTS"]   (default 256, all five)
-T0=$(date +%s); CALL=${1:-450}; B=${2:-256}; VARIANTS=${3:-"before skip stem attn both"}
+#   wide        skip with E 8x wider (unet.base 16 -> 128; not the gpu preset's model, and not
+#               parameter-compatible), batch 32 whatever BATCH says: what MFU the same stack reaches
+#               when E's FLOPs sit in wide layers (276 GFLOP an example against the preset's 2.05)
+# usage: bash experiments/device/bench_speedups.sh SECONDS [BATCH] ["VARIANTS"]   (default 256, the first five)
+T0=$(date +%s); CALL=${1:-450}; B=${2:-256}; VARIANTS=${3:-"before skip stem attn both"}   # wide on request
 source experiments/device/setup.sh; mkdir -p .state
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee $OUT/gpu.txt
@@ -17,6 +20,7 @@ flags_of() {
     stem) echo "--config.model.vision.stem_impl=fused";;
     attn) echo "--config.model.unet.attn_impl=cudnn";;
     both) echo "--config.model.vision.stem_impl=fused --config.model.unet.attn_impl=cudnn";;
+    wide) echo "--config.model.unet.base=128 --config.per_device_batch=32";;   # 134x the FLOPs an example
     *) echo "unknown variant $1" >&2; return 1;;
   esac
 }
