@@ -1,11 +1,12 @@
 """Paired comparison of two methods on the same episodes.
 
-  python -m experiments.compare A.json B.json [--records DIR ...] [--labels A,B] [--json OUT]
+  python -m experiments.compare A.json B.json [--records DIR ...] [--labels A,B] [--json OUT] [--png FIG]
 
 A and B are experiments.evaluate (or merge_evals) JSON files of the same level, benchmark version, split
 and episodes per (task, seed); the (task, seed) pairs both have are compared episode by episode
 (cotdiff_jax/eval/paired.py): per task, per family and overall, each method's success rate, A - B with
-a 95% interval, the episodes only one of them solved and the exact McNemar p-value. Evaluations written
+a 95% interval, the episodes only one of them solved and the exact McNemar p-value; --png draws those
+differences as a forest plot (needs opencv-python-headless). Evaluations written
 before per-episode successes were saved need their per-episode records (`evaluate --records DIR`).
 
   python -m experiments.compare A.npz B.npz [--labels A,B] [--boot N] [--json OUT]
@@ -31,6 +32,8 @@ def main(argv=None) -> int:
                   help="the table's names of A and B (default: the methods, or the file names when both "
                        'are one method)')
   ap.add_argument('--json', default=None, help='write the comparison here')
+  ap.add_argument('--png', default=None, help='draw the paired differences here (a forest plot; '
+                                               'success comparisons only; needs opencv-python-headless)')
   ap.add_argument('--boot', type=int, default=1000, help='bootstrap resamples of a FID comparison (.npz inputs)')
   args = ap.parse_args(argv)
   labels = None
@@ -60,6 +63,11 @@ def main(argv=None) -> int:
     result['git_commit'] = cli.git_commit()
     cli.write_json(args.json, result)
     print(f'wrote {args.json}')
+  if args.png:
+    from envs.tabletop import render
+    from experiments import report
+    render.write_png(args.png, report.paired_figure(result))
+    print(f'wrote {args.png}')
   return 0
 
 
@@ -67,6 +75,9 @@ def _compare_fid(args, labels) -> int:
   from cotdiff_jax.metrics import fid
   if not (args.a.endswith('.npz') and args.b.endswith('.npz')):
     print('compare: a FID comparison needs two experiments.fidelity --features_out .npz files', file=sys.stderr)
+    return 2
+  if args.png:
+    print('compare: --png draws success comparisons (.json inputs) only', file=sys.stderr)
     return 2
   if args.boot < 100:
     print(f'compare: --boot must be >= 100 for a 95% interval, got {args.boot}', file=sys.stderr)

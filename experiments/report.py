@@ -332,6 +332,42 @@ def bar_figure(groups: list[str], series: list[str], values: np.ndarray, h=240, 
   return img
 
 
+def paired_figure(result: dict, span: float = 0.5, w: int = 720, row_h: int = 22) -> np.ndarray:
+  """A forest plot of experiments.compare's paired result: per task, then per family, A - B in points
+  with its 95% interval, on a fixed axis of +-span (a difference past it is drawn to the edge, with an
+  arrow). Bars whose interval excludes 0 are blue (A ahead) or red (B ahead), others grey. Text needs
+  cv2 (opencv-python-headless), imported here only."""
+  import cv2
+  a, b = (result[k].get('label', result[k].get('method', k)) for k in ('a', 'b'))
+  rows = list(result['tasks'].items()) + [(f, result['families'][f]) for f in result['families']]
+  n_tasks = len(result['tasks'])
+  top, label_w, right = 44, 250, 20
+  h = top + row_h * (len(rows) + 1) + 30
+  img = _canvas(h, w)
+  x0, x1 = label_w, w - right
+  to_x = lambda d: int(round(x0 + (np.clip(d, -span, span) + span) / (2 * span) * (x1 - x0)))
+  text = lambda t, x, y, scale=0.42, c=(0, 0, 0): cv2.putText(img, t, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                                                             c, 1, cv2.LINE_AA)
+  text(f'{a} - {b}, success points (95% paired interval)', 8, 18, 0.5)
+  for tick in np.linspace(-span, span, 5):
+    x = to_x(tick)
+    img[top - 6:h - 30, x] = 200 if tick else 0
+    text(f'{100 * tick:+.0f}', x - 12, h - 12)
+  for i, (name, r) in enumerate(rows):
+    y = top + row_h * (i + (1 if i >= n_tasks else 0)) + row_h // 2
+    lo, hi, d = r['difference_low'], r['difference_high'], r['difference']
+    colour = (40, 80, 200) if lo > 0 else (200, 40, 40) if hi < 0 else (120, 120, 120)
+    img[y - 1:y + 2, to_x(lo):to_x(hi) + 1] = colour
+    cv2.circle(img, (to_x(d), y), 4, colour, -1)
+    for end, edge in ((lo, -span), (hi, span)):
+      if (end < edge) if edge < 0 else (end > edge):
+        cv2.arrowedLine(img, (to_x(0.8 * edge), y), (to_x(edge), y), colour, 1, tipLength=0.6)
+    n = r['episodes']
+    label = f'{name} ({n}): {100 * r["a_successes"] / n:.1f} vs {100 * r["b_successes"] / n:.1f}'
+    text(label, 8, y + 5, 0.42, (0, 0, 0) if i < n_tasks else (20, 20, 120))
+  return img
+
+
 def line_figure(curves: list[np.ndarray], h=200, step_px=60, ymax=1.2) -> np.ndarray:
   """Each curve [T] (NaN = missing) over generation steps 1..T, y in [0, ymax]."""
   t = max((len(c) for c in curves), default=1)

@@ -892,3 +892,30 @@ def test_fid_floor_sets_do_not_depend_on_the_batch_size_and_pair_the_still_plann
   assert not np.array_equal(ref, other['reference'])
   assert np.all(ref.astype(int) - whole['teacher_forced'] == 1)                  # x_{k+1} - x_k
   assert set(np.unique(ref.astype(int) - whole['autoregressive'])) == {1, 2, 3}  # x_{k+1} - x_0, k = 0..2
+
+
+def test_paired_figure_draws_each_interval_where_its_numbers_put_it(tmp_path):
+  """compare --png: one bar per task and family, at the pixels of its interval on the +-span axis, blue
+  where A is ahead beyond its interval, red where B is, grey otherwise; refused for FID inputs."""
+  pytest.importorskip('cv2')
+  from experiments import compare, report
+  row = lambda d, lo, hi: dict(difference=d, difference_low=lo, difference_high=hi, episodes=100,
+                               a_successes=50, b_successes=50)
+  result = dict(a=dict(label='A'), b=dict(label='B'),
+                tasks={'t1': row(0.2, 0.1, 0.3), 't2': row(-0.2, -0.3, -0.1)},
+                families={'overall': row(0.0, -0.7, 0.05)})
+  span, w, row_h = 0.5, 720, 22
+  img = report.paired_figure(result, span=span, w=w, row_h=row_h)
+  to_x = lambda d: int(round(250 + (d + span) / (2 * span) * (w - 20 - 250)))
+  ys = [44 + row_h // 2, 44 + row_h + row_h // 2, 44 + 3 * row_h + row_h // 2]   # a gap before the families
+  for y, colour, (lo, hi) in zip(ys, [(40, 80, 200), (200, 40, 40), (120, 120, 120)],
+                                 [(0.1, 0.3), (-0.3, -0.1), (-0.5, 0.05)]):   # -0.7 is drawn at the edge
+    inside = [to_x(lo + 0.01), to_x((lo + hi) / 2 + 0.03), to_x(hi - 0.01)]
+    assert all(tuple(img[y, x]) == colour for x in inside), (y, colour)
+    assert tuple(img[y, to_x(hi + 0.04)]) != colour and tuple(img[y + 6, to_x(lo + 0.01)]) != colour
+  pa = tmp_path / 'a.json'
+  a = _eval_doc([_paired_outcome('rearrange', 0, '1100110000')], method='cotdiff')
+  pa.write_text(json.dumps(a))
+  png = tmp_path / 'f.png'
+  assert compare.main([str(pa), str(pa), '--png', str(png)]) == 0 and png.stat().st_size > 0
+  assert compare.main([str(tmp_path / 'x.npz'), str(tmp_path / 'y.npz'), '--png', str(png)]) == 2
