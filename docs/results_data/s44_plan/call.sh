@@ -1,4 +1,4 @@
-# Session 44 (written; never ran: no machine started in 12 tries). Every device call runs this (call 1 on a fresh machine, the rest warm). Two jobs side by
+# Session 44 (written; no machine started in 12 tries); it ran in session 45 (docs/results_data/h200_2026-12-24_s45). Every device call runs this (call 1 on a fresh machine, the rest warm). Two jobs side by
 # side: (a) the SuSIE-style row alone (session 40's call.sh with RUNS=susie: 2000 stage-2 steps from the
 # released planner on data seed 4, then its L1 evaluation), (b) the block-frame F under the released
 # planner on the same L1 episodes as session 39's row. Both resume what an earlier call left.
@@ -11,4 +11,4 @@ RUNS=susie bash docs/results_data/h100_2026-12-23_s40/call.sh $CALL &
 ( MEMFRAC=0.4 PACK_CACHE=0 REL=releases/gpu_h100 TAG=blockF_ TASKS=$TL \
     EVAL_EXTRA="--config.ckpt.policy=releases/gpu_h100_block/policy" \
     nice -n 19 bash experiments/device/gpu_eval.sh $(( CALL - 10 )) 100 cotdiff > $OUT/blockF.txt 2>&1 ) &
-wait; ls -la $OUT; tail -4 $OUT/susie.txt $OUT/blockF.txt
+wait; ls -la $OUT; tail -n 4 $OUT/susie.txt $OUT/blockF.txt
