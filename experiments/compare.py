@@ -47,8 +47,12 @@ def main(argv=None) -> int:
   from cotdiff_jax.eval import paired
   docs = []
   for p in (args.a, args.b):
-    with open(p) as f:
-      docs.append(json.load(f))
+    try:
+      with open(p) as f:
+        docs.append(json.load(f))
+    except (OSError, json.JSONDecodeError) as e:
+      print(f'compare: cannot read the evaluation JSON {p}: {e}', file=sys.stderr)
+      return 2
   try:
     result = paired.compare(docs[0], docs[1], (args.a, args.b), args.records, labels)
   except ValueError as e:

@@ -919,3 +919,4 @@ def test_paired_figure_draws_each_interval_where_its_numbers_put_it(tmp_path):
   png = tmp_path / 'f.png'
   assert compare.main([str(pa), str(pa), '--png', str(png)]) == 0 and png.stat().st_size > 0
   assert compare.main([str(tmp_path / 'x.npz'), str(tmp_path / 'y.npz'), '--png', str(png)]) == 2
+  assert compare.main([str(pa), str(tmp_path / 'missing.json')]) == 2   # a clear error, no traceback
