@@ -338,9 +338,9 @@ def paired_figure(result: dict, span: float = 0.5, w: int = 720, row_h: int = 22
   arrow). Bars whose interval excludes 0 are blue (A ahead) or red (B ahead), others grey. Text needs
   cv2 (opencv-python-headless), imported here only."""
   import cv2
-  a, b = (result[k].get('label', result[k].get('method', k)) for k in ('a', 'b'))
-  rows = list(result['tasks'].items()) + [(f, result['families'][f]) for f in result['families']]
-  n_tasks = len(result['tasks'])
+  from cotdiff_jax.eval import paired
+  a, b = paired.labels(result)
+  rows = paired.rows(result)
   top, label_w, right = 44, 250, 20
   h = top + row_h * (len(rows) + 1) + 30
   img = _canvas(h, w)
@@ -353,8 +353,8 @@ def paired_figure(result: dict, span: float = 0.5, w: int = 720, row_h: int = 22
     x = to_x(tick)
     img[top - 6:h - 30, x] = 200 if tick else 0
     text(f'{100 * tick:+.0f}', x - 12, h - 12)
-  for i, (name, r) in enumerate(rows):
-    y = top + row_h * (i + (1 if i >= n_tasks else 0)) + row_h // 2
+  for i, (name, r, family) in enumerate(rows):
+    y = top + row_h * (i + family) + row_h // 2   # a blank row between tasks and families
     lo, hi, d = r['difference_low'], r['difference_high'], r['difference']
     colour = (40, 80, 200) if lo > 0 else (200, 40, 40) if hi < 0 else (120, 120, 120)
     img[y - 1:y + 2, to_x(lo):to_x(hi) + 1] = colour
@@ -364,7 +364,7 @@ def paired_figure(result: dict, span: float = 0.5, w: int = 720, row_h: int = 22
         cv2.arrowedLine(img, (to_x(0.8 * edge), y), (to_x(edge), y), colour, 1, tipLength=0.6)
     n = r['episodes']
     label = f'{name} ({n}): {100 * r["a_successes"] / n:.1f} vs {100 * r["b_successes"] / n:.1f}'
-    text(label, 8, y + 5, 0.42, (0, 0, 0) if i < n_tasks else (20, 20, 120))
+    text(label, 8, y + 5, 0.42, (20, 20, 120) if family else (0, 0, 0))
   return img
 
 

@@ -108,12 +108,24 @@ def compare(a: dict, b: dict, names=('A', 'B'), record_dirs=(), labels=None) -> 
           'families': {f: _counts(by_family[f]) for f in families}}
 
 
+def labels(result: dict) -> tuple[str, str]:
+  """The names of A and B: as told (--labels, or file names), else the methods."""
+  return tuple(result[k]['label'] if 'label' in result[k] else result[k]['method'] for k in ('a', 'b'))
+
+
+def rows(result: dict) -> list[tuple[str, dict, bool]]:
+  """(name, counts, is_family) of every compared task, then of every family: the order tables and
+  figures show them in."""
+  return ([(t, r, False) for t, r in result['tasks'].items()] +
+          [(f, r, True) for f, r in result['families'].items()])
+
+
 def markdown(result: dict) -> str:
-  a, b = (result[k].get('label', result[k]['method']) for k in ('a', 'b'))
+  a, b = labels(result)
   lines = [f'| task / family | episodes | {a} | {b} | {a} - {b} (points, 95%) | only {a} | only {b} | McNemar p |',
            '|---|---|---|---|---|---|---|---|']
-  rows = [(t, r) for t, r in result['tasks'].items()] + [(f'**{f}**', r) for f, r in result['families'].items()]
-  for g, r in rows:
+  for name, r, family in rows(result):
+    g = f'**{name}**' if family else name
     n = r['episodes']
     lines.append(f'| {g} | {n} | {100 * r["a_successes"] / n:.1f} | {100 * r["b_successes"] / n:.1f} | '
                  f'{100 * r["difference"]:+.1f} [{100 * r["difference_low"]:+.1f}, {100 * r["difference_high"]:+.1f}] | '
