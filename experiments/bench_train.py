@@ -2,8 +2,16 @@
     [--profile DIR]
 
 Examples/s, step time and model FLOPs utilisation of each stage's update on synthetic batches of the
-configured global batch. FLOPs: the compiled update's own count (XLA cost_analysis); peak: a large
-bf16 matmul timed on the same device in the same run. MFU = (FLOPs / step time) / peak.
+configured global batch. Peak: a large bf16 matmul timed on the same device in the same run.
+MFU = (model FLOPs / step time) / peak.
+
+Model FLOPs: XLA's cost analysis of the update as lowered (before backend optimisation), with the
+reference implementations (`vision.stem_impl=conv`, `unet.attn_impl=xla`) whatever the config picks, so
+that one model has one count on every backend and under every kernel choice. The compiled update's own
+count is reported beside it (`flops_compiled`) but is not used: on the GPU it leaves out the work of
+library calls (cuDNN convolutions and fused attention), 3.6x fewer FLOPs than the model does at the gpu
+preset and 7.8x fewer with E 8x wider (docs/benchmarks.md, session 46), while on the CPU the two agree
+within 5%.
 
 --profile DIR: after the timed steps, 3 more under jax.profiler (cotdiff_jax/train/profile.py), the
 trace in DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev) beside the compiled update's HLO
@@ -31,11 +39,24 @@ _FROZEN = flags.DEFINE_enum('frozen_grads', 'skip', ['skip', 'compute'],
                             "'compute' (the update before session 44, for a side-by-side ratio)")
 
 
-def _flops(compiled) -> float:
-  ca = compiled.cost_analysis()
+def _flops(stage_or_lowered) -> float:
+  """XLA's FLOP count of a Lowered or Compiled computation (0 where the backend gives none)."""
+  ca = stage_or_lowered.cost_analysis()
   if isinstance(ca, (list, tuple)):
     ca = ca[0] if ca else {}
   return float((ca or {}).get('flops', 0.0))
+
+
+REFERENCE_IMPLS = {'vision': ('stem_impl', 'conv'), 'unet': ('attn_impl', 'xla')}
+
+
+def reference_model_config(mcfg):
+  """The same model with the reference implementation of every part that has a fused one: the
+  parameters and the maths are the same, and XLA can count all of its work."""
+  ref = mcfg.copy_and_resolve_references()
+  for part, (key, value) in REFERENCE_IMPLS.items():
+    ref[part][key] = value
+  return ref
 
 
 def peak_flops(n: int) -> float:
@@ -52,28 +73,36 @@ def peak_flops(n: int) -> float:
   return 2.0 * n ** 3 * reps / (time.perf_counter() - t)
 
 
-def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None) -> dict:
+def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None,
+                frozen_grads: str = 'skip') -> dict:
   import jax
   import jax.numpy as jnp
   from cotdiff_jax import models as models_lib
   from cotdiff_jax.train import optim, sharding, source, stages, state as state_lib
   from experiments.configs import train as T
   mcfg = T.resolve(c)
-  models = models_lib.make_models(mcfg)
   mesh = sharding.make_mesh()
   gb = sharding.global_batch_size(c.per_device_batch, mesh)
-  params = stages.init_params(models, jax.random.key(0), stage, c.policy.head)
-  trainable = stages.trainable_mask(stage, params, c.diffusion.freeze_align)
-  tx = optim.make_optimizer(c.optim, trainable)
-  st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
   compute = jnp.bfloat16 if mcfg.dtype == 'bfloat16' else jnp.float32
-  update = state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh,
-                                    trainable=trainable if _FROZEN.value == 'skip' else None)
+
+  def update_of(model_cfg):
+    models = models_lib.make_models(model_cfg)
+    params = stages.init_params(models, jax.random.key(0), stage, c.policy.head)
+    trainable = stages.trainable_mask(stage, params, c.diffusion.freeze_align)
+    tx = optim.make_optimizer(c.optim, trainable)
+    st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
+    return st, state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh,
+                                        trainable=trainable if frozen_grads == 'skip' else None)
+
+  st, update = update_of(mcfg)
   batch = sharding.shard_batch(source.SyntheticSource(c.env, 8, 0, 0, gb).batch(0), mesh)
+  ref_st, ref_update = update_of(reference_model_config(mcfg))
+  model_flops = _flops(ref_update.lower(ref_st, batch))
+  del ref_st, ref_update
   t = time.perf_counter()
   compiled = update.lower(st, batch).compile()
   compile_s = time.perf_counter() - t
-  flops = _flops(compiled)
+  flops_compiled = _flops(compiled)
   st, m = compiled(st, batch)
   jax.block_until_ready(m)
   t = time.perf_counter()
@@ -82,8 +111,9 @@ def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None) -> di
   jax.block_until_ready(m)
   step_s = (time.perf_counter() - t) / steps
   row = dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
-             flops_per_step=flops, compile_s=compile_s, dtype=mcfg.dtype, frozen_grads=_FROZEN.value,
-             stem_impl=mcfg.vision.get('stem_impl', 'conv'))
+             flops_per_step=model_flops, flops_compiled=flops_compiled, compile_s=compile_s,
+             dtype=mcfg.dtype, frozen_grads=frozen_grads, stem_impl=mcfg.vision.get('stem_impl', 'conv'),
+             attn_impl=mcfg.unet.get('attn_impl', 'xla'))
   if profile_dir:
     from cotdiff_jax.train import profile
     _, row['profile'] = profile.profile_update(compiled, st, batch, os.path.join(profile_dir, stage))
@@ -103,12 +133,12 @@ def main(argv):
   rows = []
   out = dict(cli.provenance(), preset=c.preset, peak_flops=peak, peak_matmul=n, stages=rows)
   for stage in _STAGES.value:
-    r = bench_stage(c, stage, _STEPS.value, _PROFILE.value)
+    r = bench_stage(c, stage, _STEPS.value, _PROFILE.value, _FROZEN.value)
     r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0
     rows.append(r)
     print(f'{stage:10s} batch {r["global_batch"]:5d}  {r["examples_per_s"]:9.1f} ex/s  step '
           f'{1e3 * r["step_s"]:8.2f} ms  {r["flops_per_step"] / 1e9:8.2f} GFLOP  MFU {100 * r["mfu"]:5.1f}%  '
-          f'(compile {r["compile_s"]:.1f} s)', flush=True)
+          f'(compiled count {r["flops_compiled"] / 1e9:.2f} GFLOP; compile {r["compile_s"]:.1f} s)', flush=True)
     if 'profile' in r:
       from cotdiff_jax.train import profile
       print('\n'.join('  ' + line for line in profile.describe(r['profile'])), flush=True)

@@ -215,3 +215,21 @@ def test_textures_are_distinguishable_in_the_top_view():
   draw = lambda y, key: (jnp.full(y.shape, block), jnp.asarray(y))
   acc, wrong = _accuracy(None, draw, assets.NUM_TEXTURES, 40, 15, jax.random.PRNGKey(12))
   assert acc >= 0.95, (acc, [(assets.TEXTURES[a].name, assets.TEXTURES[b].name) for a, b in wrong])
+
+
+def test_write_png_makes_missing_folders_and_stores_the_pixels(tmp_path):
+  import struct
+  import zlib
+  img = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3) * 7
+  path = tmp_path / 'new' / 'deeper' / 'fig.png'
+  render.write_png(str(path), img)
+  data = path.read_bytes()
+  assert data[:8] == b'\x89PNG\r\n\x1a\n'
+  w, h = struct.unpack('>II', data[16:24])
+  assert (w, h) == (3, 2)
+  n = struct.unpack('>I', data[33:37])[0]          # the IDAT chunk follows IHDR's 25 bytes
+  assert data[37:41] == b'IDAT'
+  rows = zlib.decompress(data[41:41 + n])
+  stride = 1 + 3 * 3                                  # a filter byte, then RGB
+  back = np.stack([np.frombuffer(rows[r * stride + 1:(r + 1) * stride], np.uint8) for r in range(2)])
+  np.testing.assert_array_equal(back.reshape(2, 3, 3), img)

@@ -455,3 +455,30 @@ def test_a_run_on_datasets_records_their_tasks(tmp_path):
   assert loop.stage_meta(c, 'policy', T.resolve(c), 4)['tasks'] == ['rearrange', 'same_shape']
   c.data.source = 'synthetic'
   assert source.trained_tasks(c) == list(c.data.tasks)
+
+
+def test_bench_counts_model_flops_on_the_reference_path_whatever_kernel_runs():
+  """bench_train's MFU divides the model's FLOPs, counted on the lowered reference implementation: a
+  convolution's count is the analytic one, and choosing the fused stem changes what is timed (its own
+  compiled count differs) but not the model FLOPs."""
+  from experiments import bench_train
+
+  def conv(w, x):
+    return jax.lax.conv_general_dilated(x, w, (1, 1), 'VALID', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+  w, x = jnp.ones((3, 3, 4, 8)), jnp.ones((2, 10, 10, 4))
+  assert bench_train._flops(jax.jit(conv).lower(w, x)) == 2 * 2 * 8 * 8 * 3 * 3 * 4 * 8
+
+  c = tiny()
+  c.per_device_batch = 2
+  rows = {}
+  for impl in ('conv', 'fused'):
+    c.model.vision.stem_impl = impl
+    rows[impl] = bench_train.bench_stage(c, 'align', steps=1)
+  assert rows['fused']['stem_impl'] == 'fused' and rows['conv']['stem_impl'] == 'conv'
+  assert rows['conv']['flops_per_step'] > 0
+  assert rows["fused"]["flops_per_step"] == rows["conv"]["flops_per_step"]
+  assert rows["fused"]["flops_compiled"] != rows["conv"]["flops_compiled"]
+  np.testing.assert_allclose(rows['conv']['flops_compiled'], rows['conv']['flops_per_step'], rtol=0.1)
+  ref = bench_train.reference_model_config(T.resolve(c))
+  assert ref.vision.stem_impl == 'conv' and ref.unet.attn_impl == 'xla' and ref.unet.base == c.model.unet.base

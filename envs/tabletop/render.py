@@ -32,6 +32,7 @@ evaluated at the hit point in the object's scaled body frame, so patterns turn w
 from __future__ import annotations
 
 import math
+import os
 from typing import NamedTuple
 
 import jax
@@ -470,7 +471,8 @@ def render_crops(scene: Scene, cfg, num_pickable: int | None = None):
 # --- looking at it ---------------------------------------------------------------------------------
 
 def write_png(path: str, img) -> None:
-  """Minimal PNG writer (8-bit RGB or grey) with numpy + zlib: no image library needed."""
+  """Minimal PNG writer (8-bit RGB or grey) with numpy + zlib: no image library needed. Missing parent
+  folders are made, since every caller names a figure by the path it should land at."""
   import struct
   import zlib
   img = np.asarray(img, np.uint8)
@@ -483,6 +485,8 @@ def write_png(path: str, img) -> None:
                              + struct.pack('>I', zlib.crc32(tag + data) & 0xffffffff))
   png = (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, color_type, 0, 0, 0))
          + chunk(b'IDAT', zlib.compress(raw, 6)) + chunk(b'IEND', b''))
+  if os.path.dirname(path):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
   with open(path, 'wb') as f:
     f.write(png)
 
@@ -495,7 +499,6 @@ def save_montages(out_dir: str = 'docs/img', textures=('white', 'red_stripes', '
                                                         'yellow_dots', 'cyan_diagonal', 'olive_rings')):
   """Writes shapes_top.png / shapes_front.png (every shape x a few textures, as crops) and
   scene_top.png / scene_front.png (a sample scene with bases and objects, default resolution x4)."""
-  import os
   from envs.tabletop.tasks.base import yaw_quat
   os.makedirs(out_dir, exist_ok=True)
   cfg = config.env_config('same_shape')

@@ -7,7 +7,7 @@
 #   both        skip + stem + attn
 #   wide        skip with E 8x wider (unet.base 16 -> 128; not the gpu preset's model, and not
 #               parameter-compatible), batch 32 whatever BATCH says: what MFU the same stack reaches
-#               when E's FLOPs sit in wide layers (276 GFLOP an example against the preset's 2.05)
+#               when E's FLOPs sit in wide layers (274 GFLOP an example against the preset's 7.3, lowered count)
 # usage: bash experiments/device/bench_speedups.sh SECONDS [BATCH] ["VARIANTS"]   (default 256, the first five)
 T0=$(date +%s); CALL=${1:-450}; B=${2:-256}; VARIANTS=${3:-"before skip stem attn both"}   # wide on request
 source experiments/device/setup.sh; mkdir -p .state
