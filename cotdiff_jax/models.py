@@ -360,6 +360,22 @@ ABSENT_MEANS = {
     'abstract.width': 0, 'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
 
 
+# Parts with a fast implementation beside the reference one, and the reference: the same parameters and
+# the same maths, so a checkpoint may be trained with one and loaded with the other.
+REFERENCE_KERNELS = {'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
+
+
+def with_reference_kernels(cfg):
+  """A copy of model config cfg (ConfigDict) that runs every part on its reference implementation:
+  on any backend (cuDNN's fused attention needs a GPU even to initialise), and where XLA's ops are
+  the whole of the work (train/flops.py counts them)."""
+  ref = cfg.copy_and_resolve_references()
+  for dotted, value in REFERENCE_KERNELS.items():
+    part, key = dotted.split('.')
+    ref[part][key] = value
+  return ref
+
+
 def model_option(cfg, dotted: str):
   """The value of an ABSENT_MEANS key ('part.key') in a model config (ConfigDict or dict), or what its
   absence means."""

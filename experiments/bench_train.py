@@ -1,17 +1,19 @@
 """python -m experiments.bench_train [--config=experiments/configs/train.py:tiny|gpu] [--steps N] [--json FILE]
-    [--profile DIR]
+    [--profile DIR] [--count_only]
 
 Examples/s, step time and model FLOPs utilisation of each stage's update on synthetic batches of the
 configured global batch. Peak: a large bf16 matmul timed on the same device in the same run.
 MFU = (model FLOPs / step time) / peak.
 
-Model FLOPs: XLA's cost analysis of the update as lowered (before backend optimisation), with the
-reference implementations (`vision.stem_impl=conv`, `unet.attn_impl=xla`) whatever the config picks, so
-that one model has one count on every backend and under every kernel choice. The compiled update's own
-count is reported beside it (`flops_compiled`) but is not used: on the GPU it leaves out the work of
-library calls (cuDNN convolutions and fused attention), 3.6x fewer FLOPs than the model does at the gpu
-preset and 7.8x fewer with E 8x wider (docs/benchmarks.md, session 46), while on the CPU the two agree
-within 5%.
+Model FLOPs: the matrix products and convolutions of the update's jaxpr, forward and backward
+(cotdiff_jax/train/flops.py), traced with the reference implementations (`vision.stem_impl=conv`,
+`unet.attn_impl=xla`) whatever the config picks, so that one model has one count on every backend and
+under every kernel choice. XLA's count of the compiled update is reported beside it (`flops_compiled`)
+but not used: on the GPU it leaves cuDNN's convolutions and fused attention out (session 46: 539 GFLOP
+a step at the gpu preset against the model's 1,879), while on the CPU the two agree within 6%.
+
+--count_only: the model FLOPs of each stage's update and nothing else (no compile, no timing): how a
+time measured elsewhere becomes an MFU.
 
 --profile DIR: after the timed steps, 3 more under jax.profiler (cotdiff_jax/train/profile.py), the
 trace in DIR/<stage>/ (perfetto_trace.json.gz opens in ui.perfetto.dev) beside the compiled update's HLO
@@ -21,11 +23,10 @@ goes: each XLA op's time per step from the trace, grouped by what the compiled H
 time (on a GPU the rest is launch gaps and host work; a CPU runs ops on several threads at once, so
 there busy can exceed wall), and the slowest ops.
 """
-import os
-import time
 
 from absl import flags
 
+from cotdiff_jax.train import bench
 from experiments import cli
 
 _CONFIG = cli.define_config('train')
@@ -34,90 +35,11 @@ _STAGES = flags.DEFINE_list('stages', ['align', 'diffusion', 'policy'], 'stages 
 _MATMUL = flags.DEFINE_integer('matmul', None, 'peak matmul size (default 8192 on GPU, 1024 on CPU)')
 _JSON = flags.DEFINE_string('json', None, 'write the results here')
 _PROFILE = flags.DEFINE_string('profile', None, 'trace a few more updates per stage into DIR/<stage>/')
+_COUNT_ONLY = flags.DEFINE_bool('count_only', False, "model FLOPs per stage only: traced, not compiled or "
+                                 "timed (cheap on a CPU; the count is the same on every backend)")
 _FROZEN = flags.DEFINE_enum('frozen_grads', 'skip', ['skip', 'compute'],
                             "frozen parts' backward pass: 'skip' (stop_gradient, what training does) or "
                             "'compute' (the update before session 44, for a side-by-side ratio)")
-
-
-def _flops(stage_or_lowered) -> float:
-  """XLA's FLOP count of a Lowered or Compiled computation (0 where the backend gives none)."""
-  ca = stage_or_lowered.cost_analysis()
-  if isinstance(ca, (list, tuple)):
-    ca = ca[0] if ca else {}
-  return float((ca or {}).get('flops', 0.0))
-
-
-REFERENCE_IMPLS = {'vision': ('stem_impl', 'conv'), 'unet': ('attn_impl', 'xla')}
-
-
-def reference_model_config(mcfg):
-  """The same model with the reference implementation of every part that has a fused one: the
-  parameters and the maths are the same, and XLA can count all of its work."""
-  ref = mcfg.copy_and_resolve_references()
-  for part, (key, value) in REFERENCE_IMPLS.items():
-    ref[part][key] = value
-  return ref
-
-
-def peak_flops(n: int) -> float:
-  import jax
-  import jax.numpy as jnp
-  a = jnp.ones((n, n), jnp.bfloat16)
-  f = jax.jit(lambda x: x @ x)
-  f(a).block_until_ready()
-  reps = 5
-  t = time.perf_counter()
-  for _ in range(reps):
-    out = f(a)
-  out.block_until_ready()
-  return 2.0 * n ** 3 * reps / (time.perf_counter() - t)
-
-
-def bench_stage(c, stage: str, steps: int, profile_dir: str | None = None,
-                frozen_grads: str = 'skip') -> dict:
-  import jax
-  import jax.numpy as jnp
-  from cotdiff_jax import models as models_lib
-  from cotdiff_jax.train import optim, sharding, source, stages, state as state_lib
-  from experiments.configs import train as T
-  mcfg = T.resolve(c)
-  mesh = sharding.make_mesh()
-  gb = sharding.global_batch_size(c.per_device_batch, mesh)
-  compute = jnp.bfloat16 if mcfg.dtype == 'bfloat16' else jnp.float32
-
-  def update_of(model_cfg):
-    models = models_lib.make_models(model_cfg)
-    params = stages.init_params(models, jax.random.key(0), stage, c.policy.head)
-    trainable = stages.trainable_mask(stage, params, c.diffusion.freeze_align)
-    tx = optim.make_optimizer(c.optim, trainable)
-    st = sharding.replicate(state_lib.make_train_state(params, tx, 0), mesh)
-    return st, state_lib.make_update_fn(stages.make_loss(stage, models, c), tx, 0.99, compute, mesh=mesh,
-                                        trainable=trainable if frozen_grads == 'skip' else None)
-
-  st, update = update_of(mcfg)
-  batch = sharding.shard_batch(source.SyntheticSource(c.env, 8, 0, 0, gb).batch(0), mesh)
-  ref_st, ref_update = update_of(reference_model_config(mcfg))
-  model_flops = _flops(ref_update.lower(ref_st, batch))
-  del ref_st, ref_update
-  t = time.perf_counter()
-  compiled = update.lower(st, batch).compile()
-  compile_s = time.perf_counter() - t
-  flops_compiled = _flops(compiled)
-  st, m = compiled(st, batch)
-  jax.block_until_ready(m)
-  t = time.perf_counter()
-  for _ in range(steps):
-    st, m = compiled(st, batch)
-  jax.block_until_ready(m)
-  step_s = (time.perf_counter() - t) / steps
-  row = dict(stage=stage, global_batch=gb, step_s=step_s, examples_per_s=gb / step_s,
-             flops_per_step=model_flops, flops_compiled=flops_compiled, compile_s=compile_s,
-             dtype=mcfg.dtype, frozen_grads=frozen_grads, stem_impl=mcfg.vision.get('stem_impl', 'conv'),
-             attn_impl=mcfg.unet.get('attn_impl', 'xla'))
-  if profile_dir:
-    from cotdiff_jax.train import profile
-    _, row['profile'] = profile.profile_update(compiled, st, batch, os.path.join(profile_dir, stage))
-  return row
 
 
 def main(argv):
@@ -126,14 +48,22 @@ def main(argv):
   c.data.source = 'synthetic'
   from experiments.configs import train as T
   T.validate(c)
+  if _COUNT_ONLY.value:
+    rows = [bench.bench_stage(c, s, 0, frozen_grads=_FROZEN.value, count_only=True) for s in _STAGES.value]
+    for r in rows:
+      print(f'{r["stage"]:10s} batch {r["global_batch"]:5d}  model {r["flops_per_step"] / 1e9:10.2f} GFLOP a step  '
+            f'{r["flops_per_step"] / r["global_batch"] / 1e9:8.3f} an example', flush=True)
+    if _JSON.value:
+      cli.write_json(_JSON.value, dict(cli.provenance(), preset=c.preset, stages=rows))
+    return
   import jax
   n = _MATMUL.value or (8192 if jax.default_backend() == 'gpu' else 1024)
-  peak = peak_flops(n)
+  peak = bench.peak_flops(n)
   print(f'peak (bf16 {n}^3 matmul): {peak / 1e12:.2f} TFLOP/s', flush=True)
   rows = []
   out = dict(cli.provenance(), preset=c.preset, peak_flops=peak, peak_matmul=n, stages=rows)
   for stage in _STAGES.value:
-    r = bench_stage(c, stage, _STEPS.value, _PROFILE.value, _FROZEN.value)
+    r = bench.bench_stage(c, stage, _STEPS.value, _PROFILE.value, _FROZEN.value)
     r['mfu'] = r['flops_per_step'] / r['step_s'] / peak if peak > 0 else 0.0
     rows.append(r)
     print(f'{stage:10s} batch {r["global_batch"]:5d}  {r["examples_per_s"]:9.1f} ex/s  step '

@@ -586,6 +586,27 @@ def test_policy_is_built_from_its_own_checkpoint_config(tmp_path):
           all(a.shape == b.shape for a, b in zip(jax.tree.leaves(shapes), jax.tree.leaves(params['policy']))))
 
 
+def test_a_release_trained_on_fused_kernels_is_evaluated_on_the_reference_ones(tmp_path):
+  """The gpu preset trains with cuDNN's fused attention and the fused stem (same parameters, same maths);
+  its release must still load and run on a CPU, where cuDNN's kernel cannot even be traced."""
+  import shutil
+  from cotdiff_jax import eval as evallib
+  rel = os.path.join(os.path.dirname(__file__), '..', 'releases', 'cpu_tiny')
+  shutil.copytree(os.path.join(rel, 'diffusion'), tmp_path / 'diffusion')
+  man = json.load(open(tmp_path / 'diffusion' / 'manifest.json'))
+  man['model_config'].update(dtype='bfloat16')
+  man['model_config']['unet']['attn_impl'] = 'cudnn'
+  man['model_config']['vision']['stem_impl'] = 'fused'
+  json.dump(man, open(tmp_path / 'diffusion' / 'manifest.json', 'w'))
+  c = eval_configs.get_config('tiny')
+  c.workdir = str(tmp_path)
+  models, params, prov = evallib.load_everything(c, ('planner',))
+  assert prov['planner']['source'] != 'fresh'
+  assert models.cfg.unet.attn_impl == 'xla' and models.cfg.vision.stem_impl == 'conv'
+  shapes = jax.eval_shape(models.init, jax.random.PRNGKey(0))['planner']   # traces E's attention
+  assert jax.tree.structure(shapes) == jax.tree.structure(params['planner'])
+
+
 def _eval_doc(outcomes, **fields):
   from cotdiff_jax.eval import tables
   doc = {'method': 'oracle_subgoal', 'level': 'L1', 'benchmark_version': '0.3.0', 'split': 'eval', 'preset': 'gpu',

@@ -457,28 +457,55 @@ def test_a_run_on_datasets_records_their_tasks(tmp_path):
   assert source.trained_tasks(c) == list(c.data.tasks)
 
 
-def test_bench_counts_model_flops_on_the_reference_path_whatever_kernel_runs():
-  """bench_train's MFU divides the model's FLOPs, counted on the lowered reference implementation: a
-  convolution's count is the analytic one, and choosing the fused stem changes what is timed (its own
-  compiled count differs) but not the model FLOPs."""
-  from experiments import bench_train
+def test_model_flops_count_each_product_forward_and_backward():
+  """cotdiff_jax.train.flops: a convolution and a matrix product count 2 per multiply-add; the backward
+  pass of a strided convolution costs twice its forward, not 2 x stride^2 (the dilated input's holes
+  are not work); a scan counts its body once per step."""
+  from cotdiff_jax.train import flops
 
   def conv(w, x):
-    return jax.lax.conv_general_dilated(x, w, (1, 1), 'VALID', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+    return jax.lax.conv_general_dilated(x, w, (2, 2), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
 
-  w, x = jnp.ones((3, 3, 4, 8)), jnp.ones((2, 10, 10, 4))
-  assert bench_train._flops(jax.jit(conv).lower(w, x)) == 2 * 2 * 8 * 8 * 3 * 3 * 4 * 8
+  w, x = jnp.ones((3, 3, 4, 8)), jnp.ones((2, 16, 16, 4))
+  fwd = 2 * 2 * 8 * 8 * 3 * 3 * 4 * 8
+  assert flops.model_flops(conv, w, x) == fwd
+  _, vjp = jax.vjp(conv, w, x)
+  assert flops.model_flops(vjp, jnp.ones((2, 8, 8, 8))) == 2 * fwd
+  a, b = jnp.ones((5, 6, 7)), jnp.ones((7, 3))
+  assert flops.model_flops(lambda a, b: a @ b, a, b) == 2 * 5 * 6 * 7 * 3
+  scanned = lambda a, b: jax.lax.scan(lambda c, _: (c, c @ b), a, None, length=4)[1]
+  assert flops.model_flops(jax.jit(scanned), a, b) == 4 * 2 * 5 * 6 * 7 * 3
+
+
+def test_bench_counts_model_flops_on_the_reference_path_whatever_kernel_runs():
+  """bench_train's MFU (train/bench.py) divides the model's FLOPs, counted on the reference
+  implementation: choosing the fused stem changes what is compiled and timed but not the model FLOPs,
+  which are near the CPU's compiled count (where XLA counts convolutions, unlike on a GPU)."""
+  from cotdiff_jax.train import bench
 
   c = tiny()
   c.per_device_batch = 2
   rows = {}
   for impl in ('conv', 'fused'):
     c.model.vision.stem_impl = impl
-    rows[impl] = bench_train.bench_stage(c, 'align', steps=1)
+    rows[impl] = bench.bench_stage(c, 'align', steps=1)
   assert rows['fused']['stem_impl'] == 'fused' and rows['conv']['stem_impl'] == 'conv'
   assert rows['conv']['flops_per_step'] > 0
-  assert rows["fused"]["flops_per_step"] == rows["conv"]["flops_per_step"]
-  assert rows["fused"]["flops_compiled"] != rows["conv"]["flops_compiled"]
-  np.testing.assert_allclose(rows['conv']['flops_compiled'], rows['conv']['flops_per_step'], rtol=0.1)
-  ref = bench_train.reference_model_config(T.resolve(c))
+  assert rows['fused']['flops_per_step'] == rows['conv']['flops_per_step']
+  assert rows['fused']['flops_compiled'] != rows['conv']['flops_compiled']
+  # the CPU also counts elementwise work (layer norms, softmax, the loss), 17% more in this tiny model
+  assert 0.75 < rows['conv']['flops_per_step'] / rows['conv']['flops_compiled'] <= 1.0
+  c.model.dtype, c.model.unet.attn_impl = 'bfloat16', 'cudnn'
+  ref = models_lib.with_reference_kernels(T.resolve(c))
   assert ref.vision.stem_impl == 'conv' and ref.unet.attn_impl == 'xla' and ref.unet.base == c.model.unet.base
+  assert c.model.unet.attn_impl == 'cudnn'   # a copy
+
+
+def test_cudnn_attention_is_refused_off_the_gpu_before_any_work(tmp_path):
+  if jax.default_backend() == 'gpu':
+    pytest.skip('the check is for machines without an NVIDIA GPU')
+  c = tiny(tmp_path / 'run')
+  c.model.dtype, c.model.unet.attn_impl = 'bfloat16', 'cudnn'
+  with pytest.raises(ValueError, match=r"unet.attn_impl='cudnn'.*attn_impl=xla"):
+    loop.run_stage(c, 'diffusion')
+  assert not os.path.exists(tmp_path / 'run')

@@ -161,6 +161,9 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
   from experiments.configs import eval as eval_configs
   model_cfg.dtype = eval_configs.resolve_compute_dtype(c.get('compute_dtype', 'auto'), model_cfg.dtype,
                                                        jax.default_backend())
+  # A release trained with the fused kernels (the gpu preset since session 46) is evaluated on the
+  # reference ones, the same maths: they run on a CPU, and every evaluation before was measured on them.
+  model_cfg = models_lib.with_reference_kernels(model_cfg)
   models = models_lib.make_models(model_cfg)
   params, prov = {}, {}
   for which, (d, p, meta) in loaded.items():

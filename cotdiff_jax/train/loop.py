@@ -223,6 +223,8 @@ def run_stage(c, stage: str, *, resume: bool = False, source=None, stop_at: int 
   from experiments.configs import train as train_cfg
   train_cfg.validate(c, stage)
   model_cfg = train_cfg.resolve(c)
+  from experiments.configs import model as model_configs
+  model_configs.validate_for_backend(model_cfg, jax.default_backend())
   ckpt_dir, log_dir = train_cfg.stage_dirs(c, stage)
   mesh = sharding.make_mesh()
   gb = sharding.global_batch_size(c.per_device_batch, mesh)

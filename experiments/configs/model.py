@@ -129,6 +129,15 @@ def model_config(preset: str = 'gpu') -> ml_collections.ConfigDict:
   return c
 
 
+def validate_for_backend(c: ml_collections.ConfigDict, backend: str) -> None:
+  """Raises ValueError where a kernel choice cannot run on `backend` (jax.default_backend()): the check
+  a training run makes before any work, since the config alone is valid on every machine."""
+  if c.unet.get('attn_impl', 'xla') == 'cudnn' and backend != 'gpu':
+    raise ValueError(f"model config: unet.attn_impl='cudnn' is invalid on backend {backend!r}; allowed: "
+                     "'xla' (pass --config.model.unet.attn_impl=xla: the same model and parameters; "
+                     "cuDNN's fused kernel needs an NVIDIA GPU)")
+
+
 def validate_model_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError naming the field and its allowed range."""
   def bad(field, value, allowed):

@@ -89,6 +89,10 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
+    # The fused kernels: the same model and parameters, 1.34x faster an update at batch 256 on an H200
+    # (docs/benchmarks.md, session 46). Training on a CPU with this preset needs attn_impl=xla.
+    c.model.vision.stem_impl = 'fused'
+    c.model.unet.attn_impl = 'cudnn'
     c.data.tasks = ('rearrange', 'rearrange_then_restore', 'same_texture', 'same_shape',
                     'manipulate_old_neighbor', 'pick_in_order_then_restore',
                     'sweep_without_exceeding', 'sweep_without_touching')

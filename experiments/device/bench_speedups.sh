@@ -1,26 +1,28 @@
 # One device call: stage 2's update at the gpu preset under each parameter-compatible speed-up, one
 # bench_train process per variant, one after another on the same card (ratios side by side):
-#   before      the update before session 44 (every gradient computed, frozen ones dropped)
-#   skip        frozen parts behind stop_gradient (the default since session 44)
+#   before      the update before session 44 (every gradient computed, frozen ones dropped), reference kernels
+#   skip        frozen parts behind stop_gradient (since session 44), reference kernels (conv stem, XLA attention)
 #   stem        skip + V's fused stem and patchify (model.vision.stem_impl=fused)
 #   attn        skip + E's attention through cuDNN's fused kernel (model.unet.attn_impl=cudnn)
-#   both        skip + stem + attn
+#   both        skip + stem + attn: the gpu preset's default since session 46
 #   wide        skip with E 8x wider (unet.base 16 -> 128; not the gpu preset's model, and not
-#               parameter-compatible), batch 32 whatever BATCH says: what MFU the same stack reaches
-#               when E's FLOPs sit in wide layers (274 GFLOP an example against the preset's 7.3, lowered count)
+#               parameter-compatible), reference kernels, batch 32 whatever BATCH says: what MFU the same
+#               stack reaches when E's FLOPs sit in wide layers (291 model GFLOP an example against 7.3)
+# MFU is bench_train's: model FLOPs counted on the reference path (cotdiff_jax/train/flops.py).
 # usage: bash experiments/device/bench_speedups.sh SECONDS [BATCH] ["VARIANTS"]   (default 256, the first five)
 T0=$(date +%s); CALL=${1:-450}; B=${2:-256}; VARIANTS=${3:-"before skip stem attn both"}   # wide on request
 source experiments/device/setup.sh; mkdir -p .state
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee $OUT/gpu.txt
+REF="--config.model.vision.stem_impl=conv --config.model.unet.attn_impl=xla"
 flags_of() {
   case $1 in
-    before) echo "--frozen_grads compute";;
-    skip) echo "";;
-    stem) echo "--config.model.vision.stem_impl=fused";;
-    attn) echo "--config.model.unet.attn_impl=cudnn";;
+    before) echo "--frozen_grads compute $REF";;
+    skip) echo "$REF";;
+    stem) echo "--config.model.vision.stem_impl=fused --config.model.unet.attn_impl=xla";;
+    attn) echo "--config.model.vision.stem_impl=conv --config.model.unet.attn_impl=cudnn";;
     both) echo "--config.model.vision.stem_impl=fused --config.model.unet.attn_impl=cudnn";;
-    wide) echo "--config.model.unet.base=128 --config.per_device_batch=32";;   # 134x the FLOPs an example
+    wide) echo "--config.model.unet.base=128 --config.per_device_batch=32 $REF";;   # 40x the FLOPs an example
     *) echo "unknown variant $1" >&2; return 1;;
   esac
 }

@@ -48,7 +48,8 @@ def main(argv=None):
   # The abstract baseline trains in the policy stage (policy.head='abstract'), under its EMA settings.
   decay = stages.ema_decay('policy' if stage == 'abstract' else stage, ml_collections.ConfigDict(cfg))
   seed = cfg['seed'] if a.seed is None else a.seed
-  models = models_lib.make_models(ml_collections.ConfigDict(man['model_config']))
+  model_cfg = models_lib.with_reference_kernels(ml_collections.ConfigDict(man['model_config']))
+  models = models_lib.make_models(model_cfg)
   init = jax.device_get(stages.init_params(models, jax.random.key(seed), stage, man.get('policy_head') or 'policy'))
   freeze = stage == 'diffusion' and cfg['diffusion']['freeze_align'] and cfg['diffusion']['variant'] == 'cotdiff'
   trainable = stages.trainable_mask(stage, init, freeze)
