@@ -2,9 +2,9 @@
 
   python -m experiments.model_summary [--preset tiny|gpu|default] [--batch 1]
 
-FLOPs are XLA's compiled cost analysis (`jax.jit(f).lower(...).compile().cost_analysis()['flops']`) of
-each module's apply at the given batch size, on this machine's backend: an estimate from the compiler,
-not a measurement. Parameters are shapes only (jax.eval_shape), so nothing is initialised or run.
+FLOPs are model FLOPs of each module's apply at the given batch size: its matrix products and
+convolutions, counted from the jaxpr (cotdiff_jax/train/flops.py, as bench_train's MFU), so the same on
+every backend. Parameters are shapes only (jax.eval_shape), so nothing is initialised or run.
 """
 from __future__ import annotations
 
@@ -16,14 +16,8 @@ import jax.numpy as jnp
 from cotdiff_jax import models as models_lib
 from cotdiff_jax.diffusion import guidance
 from cotdiff_jax.nn import layers
+from cotdiff_jax.train.flops import model_flops
 from experiments.configs.model import PRESETS, model_config
-
-
-def compiled_flops(fn, *args) -> float:
-  cost = jax.jit(fn).lower(*args).compile().cost_analysis()
-  if isinstance(cost, (list, tuple)):  # older jax returns one dict per computation
-    cost = cost[0] if cost else {}
-  return float((cost or {}).get('flops', float('nan')))
 
 
 def summary_rows(cfg, batch: int = 1):
@@ -44,19 +38,19 @@ def summary_rows(cfg, batch: int = 1):
 
   rows = [
       ('V (vision encoder, one frame)', pp['vision'],
-       compiled_flops(lambda p, x: m.planner.apply({'params': p}, x, method=lambda s, x: s.vision(x)), pp, img)),
+       model_flops(lambda p, x: m.planner.apply({'params': p}, x, method=lambda s, x: s.vision(x)), pp, img)),
       ('prompt encoder (incl. V on its images)', {'p': pp['prompt'], 'i': pp['image_pool']},
-       compiled_flops(m.encode_prompt, pp, prompt)),
+       model_flops(m.encode_prompt, pp, prompt)),
       ('S (alignment, incl. V on x0 and xi)', pp['align'],
-       compiled_flops(lambda p, c: m._apply(p, img, img, c.prompt_tokens, c.prompt_mask,
+       model_flops(lambda p, c: m._apply(p, img, img, c.prompt_tokens, c.prompt_mask,
                                             method=models_lib.Planner.align_tokens), pp, cond)),
-      ('D (mask head)', pp['mask_head'], compiled_flops(m.mask_logits, pp, cond.z_align)),
+      ('D (mask head)', pp['mask_head'], model_flops(m.mask_logits, pp, cond.z_align)),
       ('E (UNet, one forward)', pp['unet'],
-       compiled_flops(lambda p, x, tt, c: m.unet_cond(p, x, tt, img, c, 0), pp, x_t, t, cond)),
-      (f'E guided ({k1} passes in one call)', {}, compiled_flops(guided_unet, pp, x_t, t, cond)),
-      ('F (goal policy)', params['policy'], compiled_flops(m.policy_apply, params['policy'], img, img)),
+       model_flops(lambda p, x, tt, c: m.unet_cond(p, x, tt, img, c, 0), pp, x_t, t, cond)),
+      (f'E guided ({k1} passes in one call)', {}, model_flops(guided_unet, pp, x_t, t, cond)),
+      ('F (goal policy)', params['policy'], model_flops(m.policy_apply, params['policy'], img, img)),
       ('abstract planner (baseline)', params['abstract'],
-       compiled_flops(m.abstract_apply, params['abstract'], img, prompt)),
+       model_flops(m.abstract_apply, params['abstract'], img, prompt)),
   ]
   totals = {k: layers.num_params(p) for k, p in params.items()}
   return rows, totals
@@ -70,7 +64,7 @@ def main(argv=None):
   cfg = model_config(args.preset)
   rows, totals = summary_rows(cfg, args.batch)
   print(f'preset {cfg.preset}: {cfg.height}x{cfg.width} x {len(cfg.views)} views, dtype {cfg.dtype}, '
-        f'batch {args.batch}; FLOPs = XLA compiled cost analysis ({jax.default_backend()})')
+        f'batch {args.batch}; model FLOPs (matrix products and convolutions, from the jaxpr)')
   print(f'{"module":44s} {"params":>10s} {"GFLOP/fwd":>10s}')
   for name, p, flops in rows:
     n = layers.num_params(p) if p else 0

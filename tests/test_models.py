@@ -775,6 +775,28 @@ def test_padded_fused_attention_matches_flax_attention(head_width):
     layers.attention_fn('flash')
 
 
+@pytest.mark.skipif(jax.default_backend() != 'gpu', reason="cuDNN's fused kernel runs on an NVIDIA GPU only")
+def test_cudnn_attention_matches_xla_attention_forward_and_backward():
+  # The gpu train preset trains E through cuDNN's kernel, and every evaluation runs XLA's: the two must
+  # agree, values and gradients, at E's shapes (256 pixel queries; 256 + 33 keys, some masked out).
+  r = np.random.default_rng(0)
+  for head_width, tk in ((12, 256), (20, 289)):
+    q, k, v = (jnp.asarray(r.normal(size=(4, n, 4, head_width)), jnp.bfloat16) for n in (256, tk, tk))
+    mask = jnp.asarray(r.random((4, 1, 1, tk)) > 0.2).at[:, :, :, 0].set(True)
+
+    def loss(q, k, v, fn):
+      return (fn(q, k, v, mask=mask).astype(jnp.float32) ** 2).mean()
+
+    for argnums in (None, (0, 1, 2)):
+      got = (layers.fused_attention(q, k, v, mask=mask) if argnums is None else
+             jax.grad(loss, argnums)(q, k, v, layers.fused_attention))
+      want = (nn.dot_product_attention(q, k, v, mask=mask) if argnums is None else
+              jax.grad(loss, argnums)(q, k, v, nn.dot_product_attention))
+      for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        g, w = np.asarray(g, np.float32), np.asarray(w, np.float32)
+        np.testing.assert_allclose(g, w, atol=0.02 * np.abs(w).max() + 1e-6)
+
+
 def test_fused_attention_hands_cudnn_shapes_it_accepts(monkeypatch):
   # cuDNN's checks (run only on a GPU) refuse a mask broadcast along Tq or Tk (flax hands attention_fn
   # [B, 1, 1, Tk] key masks) and, when training with a mask, odd sequence lengths; the H200 bench of

@@ -1,7 +1,7 @@
 """Training config shared by the three stages (pretrain_align, finetune_diffusion, train_policy).
 
 Presets: 'tiny' (the CPU default every command runs with; 32x64 images, minutes) and 'gpu' (one GPU,
-64x128, bf16 compute). Pick with --config=experiments/configs/train.py:gpu, override any field with
+64x128, bf16 compute, the fused stem and cuDNN attention). Pick with --config=experiments/configs/train.py:gpu, override any field with
 --config.a.b=value. `validate(c)` raises ValueError naming the field and its allowed range, before any
 work starts. `resolve(c)` returns the model config with the stage options copied in (the stage options
 are the one place frame concat, condition dropout and the backward term are set).

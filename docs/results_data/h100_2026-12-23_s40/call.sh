@@ -5,6 +5,8 @@
 # usage: COTDIFF_GIT_COMMIT=<sha> [RUNS=susie] bash docs/results_data/h100_2026-12-23_s40/call.sh SECONDS
 # RUNS (default 'cot4 susie') picks the runs: with device time for two calls only, RUNS=susie trains the
 # SuSIE-style row alone (about twice the steps/s of two side by side) and leaves its evaluation the GPU.
+# RUNS=subprompt (session 46) trains the SuSIE + privileged sub-prompts row the same way (gpu_subprompt),
+# on the gpu preset's fused kernels since 2b41b43 (the twins above ran on the reference ones).
 CALL=${1:-575}; source experiments/device/setup.sh
 B="--config.model.abstract.spatial=True --config.model.unet.scene_concat=True --config.init_from=releases/gpu_h100/diffusion \
   --config.data.seed=4 --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',)"
@@ -18,4 +20,5 @@ one() {  # name, stage, extra train flags, eval method
 RUNS=${RUNS:-"cot4 susie"}
 [[ " $RUNS " == *" cot4 "* ]] && { one cot4 diffusion "" cotdiff > $OUT/cot4.txt 2>&1 & }
 [[ " $RUNS " == *" susie "* ]] && { one susie susie "--config.init_from_other_variant=True" susie > $OUT/susie.txt 2>&1 & }
+[[ " $RUNS " == *" subprompt "* ]] && { one subprompt susie_subprompt "--config.init_from_other_variant=True" susie_subprompt > $OUT/subprompt.txt 2>&1 & }
 wait; nvidia-smi --query-gpu=name --format=csv,noheader; python3 -c "import jax; print(jax.__version__)"
