@@ -349,6 +349,11 @@ def to_uint8(images):
   return jnp.clip(jnp.round((images + 1.0) * 127.5), 0, 255).astype(jnp.uint8)
 
 
+# Parts with a fast implementation beside the reference one, and the reference: the same parameters and
+# the same maths, so a checkpoint may be trained with one and loaded with the other.
+REFERENCE_KERNELS = {'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
+
+
 # Model config keys added after weights were released, and what their absence means: every reader
 # goes through model_option, and comparing a saved config with a new one (init_from) fills them in
 # first, so weights saved before a switch existed match a config with that switch off.
@@ -357,12 +362,7 @@ ABSENT_MEANS = {
     'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
-    'abstract.width': 0, 'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
-
-
-# Parts with a fast implementation beside the reference one, and the reference: the same parameters and
-# the same maths, so a checkpoint may be trained with one and loaded with the other.
-REFERENCE_KERNELS = {'vision.stem_impl': 'conv', 'unet.attn_impl': 'xla'}
+    'abstract.width': 0, **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 
 
 def with_reference_kernels(cfg):

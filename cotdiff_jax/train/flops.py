@@ -13,7 +13,6 @@ import math
 
 import jax
 import jax.extend.core as jex
-import numpy as np
 
 
 def _sub_jaxprs(value):
@@ -70,5 +69,4 @@ def jaxpr_flops(jaxpr) -> float:
 def model_flops(fn, *args, **kwargs) -> float:
   """Matrix-product and convolution FLOPs of one call fn(*args, **kwargs), from its jaxpr (traced only:
   nothing is compiled or run). Arguments may be arrays or jax.ShapeDtypeStruct."""
-  closed = jax.make_jaxpr(fn)(*args, **kwargs)
-  return float(np.float64(jaxpr_flops(closed.jaxpr)))
+  return jaxpr_flops(jax.make_jaxpr(fn)(*args, **kwargs).jaxpr)

@@ -111,11 +111,12 @@ def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
   since the weights were saved are filled in with what their absence means (models.ABSENT_MEANS)."""
   model = models_lib.fill_absent(meta.get('model_config') or {})
   model.pop('dtype', None)
-  if isinstance(model.get('vision'), dict):
-    model['vision'].pop('stem_impl', None)
+  for dotted in models_lib.REFERENCE_KERNELS:
+    part, key = dotted.split('.')
+    if isinstance(model.get(part), dict):
+      model[part].pop(key, None)
   if isinstance(model.get('unet'), dict):
     model['unet'].pop('start_concat_words', None)
-    model['unet'].pop('attn_impl', None)
   for head in ('policy', 'abstract'):
     if isinstance(model.get(head), dict):
       model[head].pop('push_target', None)
