@@ -7,9 +7,10 @@
 # SuSIE-style row alone (about twice the steps/s of two side by side) and leaves its evaluation the GPU.
 # RUNS=subprompt (session 46) trains the SuSIE + privileged sub-prompts row the same way (gpu_subprompt),
 # on the gpu preset's fused kernels since 2b41b43 (the twins above ran on the reference ones).
+# XFLAGS (session 47) adds train flags, e.g. --config.model.unet.attn_impl=xla if cuDNN's attention fails its test.
 CALL=${1:-575}; source experiments/device/setup.sh
 B="--config.model.abstract.spatial=True --config.model.unet.scene_concat=True --config.init_from=releases/gpu_h100/diffusion \
-  --config.data.seed=4 --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',)"
+  --config.data.seed=4 --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',) $XFLAGS"
 T0=$(date +%s); TL=rearrange_then_restore,rearrange,pick_in_order_then_restore,same_texture,same_shape,manipulate_old_neighbor,sweep_without_exceeding,sweep_without_touching
 one() {  # name, stage, extra train flags, eval method
   MEMFRAC=0.4 PACK_CACHE=0 NAME=gpu_$1 STEPS=$2=2000 EXTRA="$B --stages $2 $3" bash experiments/device/gpu_train.sh $CALL
