@@ -775,7 +775,10 @@ def test_padded_fused_attention_matches_flax_attention(head_width):
     layers.attention_fn('flash')
 
 
-@pytest.mark.skipif(jax.default_backend() != 'gpu', reason="cuDNN's fused kernel runs on an NVIDIA GPU only")
+# tests/conftest.py pins the suite to the CPU unless JAX_PLATFORMS is set, so on a GPU machine this runs
+# only as `JAX_PLATFORMS=cuda python3 -m pytest ...` (session 47's device call skipped it without that).
+@pytest.mark.skipif(jax.default_backend() != 'gpu',
+                    reason="cuDNN's fused kernel runs on an NVIDIA GPU only (on one, set JAX_PLATFORMS=cuda)")
 def test_cudnn_attention_matches_xla_attention_forward_and_backward():
   # The gpu train preset trains E through cuDNN's kernel, and every evaluation runs XLA's: the two must
   # agree, values and gradients, at E's shapes (256 pixel queries; 256 + 33 keys, some masked out).
