@@ -12,6 +12,11 @@ Methods (the rows of the paper's Tables 1-2):
   susie            the same diffusion model with the alignment tokens dropped at every guidance level (the
                    condition-dropout branch the model was trained with), conditioned on frame + prompt only
   susie_subprompt  susie, prompted with the task's privileged step-wise sub-prompt of the current state
+  susie_subprompt_plan  the same planner prompted with the sub-prompts decomposed in advance: the oracle's
+                   own episode from the reset state, one sub-prompt per step, the k-th at the env's k-th
+                   step (the last one after the oracle is done), so no feedback from what really happened;
+                   the paper's "SuSIE + sub-prompts" setting, where susie_subprompt's re-planning also says
+                   how to recover
   oracle_subgoal   the oracle re-plans from the current state, the env simulates that primitive from a copy
                    of the state, and its rendered result is the subgoal; F still sees images only
 
@@ -36,11 +41,15 @@ from cotdiff_jax.diffusion import guidance, samplers, targets
 from cotdiff_jax.nn import layers
 from envs import rollout
 
-METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'oracle_subgoal')
-GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt')
+METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'oracle_subgoal')
+GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt', 'susie_subprompt_plan')
+# The methods that condition E on a sub-prompt, and which trained planner (train_all stage) they use.
+SUBPROMPT_METHODS = ('susie_subprompt', 'susie_subprompt_plan')
+PLANNER_STAGE = {'susie': 'susie', 'susie_subprompt': 'susie_subprompt', 'susie_subprompt_plan': 'susie_subprompt'}
 # Parameter trees each method needs out of {'planner', 'policy', 'abstract'}.
 NEEDS = {'cotdiff': ('planner', 'policy'), 'abstract': ('abstract',), 'susie': ('planner', 'policy'),
-         'susie_subprompt': ('planner', 'policy'), 'oracle_subgoal': ('policy',)}
+         'susie_subprompt': ('planner', 'policy'), 'susie_subprompt_plan': ('planner', 'policy'),
+         'oracle_subgoal': ('policy',)}
 _ALIGN = guidance.COND_NAMES.index('align')
 
 
@@ -197,9 +206,30 @@ class ClosedLoop:
   def _prepare(self):
     return jax.jit(lambda pp, states, x0: self.models.episode_context(pp, x0, episode_prompt(states)))
 
+  @functools.cached_property
+  def _plan_subprompts(self):
+    return jax.jit(jax.vmap(functools.partial(rollout.planned_subprompts, self.env)))
+
+  def step_subprompt(self, states, context=None):
+    """(tokens, img_ref, mask) [B, L]: the sub-prompt E reads at this step. susie_subprompt: the task's,
+    re-planned from the state at hand; susie_subprompt_plan: row `env steps taken` of the decomposition
+    made at reset, which is prepare()'s output (context)."""
+    if self.method == 'susie_subprompt_plan':
+      if context is None:   # made from this state instead, it would be a re-plan under another name
+        raise ValueError("susie_subprompt_plan needs prepare()'s context: its sub-prompts are decomposed "
+                         'at reset')
+      return planned_step(context, states.info['steps'])
+    env = self.env
+    obj = jax.vmap(env.obj_state)(states)
+    return jax.vmap(lambda sp, o, pr: env.task.subprompt(sp, o, pr, env.cfg.subprompt_len))(
+        states.spec, obj, states.progress)
+
   def prepare(self, params, states, x0):
     """The episode context of a freshly reset batch (None for methods that have none): V(x_0) and the
-    encoded prompt, which every plan step of the episode would otherwise recompute."""
+    encoded prompt, which every plan step of the episode would otherwise recompute; for
+    susie_subprompt_plan, the sub-prompts decomposed in advance ([B, N, L] each)."""
+    if self.method == 'susie_subprompt_plan':
+      return self._plan_subprompts(states)
     if not self.uses_context:
       return None
     return self._prepare(params['planner'], states, x0)
@@ -237,10 +267,8 @@ class ClosedLoop:
       action = self._decode(logits, avoid, 'abstract')
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
-      if method == 'susie_subprompt':
-        obj = jax.vmap(env.obj_state)(states)
-        sub = jax.vmap(lambda sp, o, pr: env.task.subprompt(sp, o, pr, env.cfg.subprompt_len))(
-            states.spec, obj, states.progress)
+      if method in SUBPROMPT_METHODS:
+        sub = self.step_subprompt(states, context)
         prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:
         prompt = episode_prompt(states)
@@ -250,6 +278,19 @@ class ClosedLoop:
       subgoal = models_lib.to_uint8(gen)
     action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid, 'policy')
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
+
+
+def planned_step(planned, steps):
+  """(tokens, img_ref, mask) [B, L]: row `steps` of each episode's sub-prompts decomposed in advance
+  (planned: [B, N, L] each; steps i32 [B], the env steps taken), the last non-empty row once steps passes
+  the oracle's episode."""
+  tokens, img_ref, mask = planned
+  n = mask.shape[1]
+  filled = mask.any(-1)                                                        # [B, N]
+  last = jnp.max(jnp.where(filled, jnp.arange(n)[None], 0), axis=1)
+  k = jnp.minimum(steps.astype(jnp.int32), last)
+  take = lambda x: jnp.take_along_axis(x, k[:, None, None], axis=1)[:, 0]
+  return take(tokens), take(img_ref), take(mask)
 
 
 def make_closed_loop(env, models, method: str = 'cotdiff', settings: PlannerSettings | None = None,

@@ -43,12 +43,11 @@ def _with_unfinished(final):
   return jnp.where(stuck, base.FAILURE_INDEX['oracle_unfinished'], f).astype(f.dtype)
 
 
-def episode_rollout(env: envlib.TabletopEnv, key):
-  """One oracle episode (unbatched): reset, then N oracle steps in a scan."""
+def _oracle_scan(env: envlib.TabletopEnv, state0):
+  """(final state, per-step outputs [N, ...]) of N oracle steps from state0 (unbatched)."""
   n = env.max_oracle_steps
   kp = env.num_pickable
   ls = env.cfg.subprompt_len
-  state0 = env.reset(key)
 
   def body(state, _):
     obj = env.obj_state(state)
@@ -70,7 +69,22 @@ def episode_rollout(env: envlib.TabletopEnv, key):
     }
     return new, out
 
-  final, seq = jax.lax.scan(body, state0, None, length=n)
+  return jax.lax.scan(body, state0, None, length=n)
+
+
+def planned_subprompts(env: envlib.TabletopEnv, state0):
+  """(tokens, img_ref, mask) [N, L]: the sub-prompts of the oracle's own episode from state0 (unbatched),
+  step k's in row k, mask all False once the oracle is done. A decomposition made in advance, as the
+  paper's SuSIE + sub-prompts row has it (its Sec. 4.3-4.4); task.subprompt instead re-plans from the
+  state at hand."""
+  _, seq = _oracle_scan(env, state0)
+  return seq['sub_tokens'], seq['sub_img_ref'], seq['sub_mask']
+
+
+def episode_rollout(env: envlib.TabletopEnv, key):
+  """One oracle episode (unbatched): reset, then N oracle steps in a scan."""
+  state0 = env.reset(key)
+  final, seq = _oracle_scan(env, state0)
   obj0 = env.obj_state(state0)
   first = lambda x: x[None]
   chain = {

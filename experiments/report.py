@@ -102,7 +102,7 @@ def method_label(e: dict) -> str:
   SuSIE-trained stage evaluates the CoTDiffusion planner with S's inputs dropped (evaluate's fallback):
   an inference-time ablation, which must not read as the paper's SuSIE row."""
   planner = (e.get('models') or {}).get('planner') or {}
-  if e['method'] in ('susie', 'susie_subprompt') and planner.get('stage') == 'diffusion':
+  if e['method'] in ('susie', 'susie_subprompt', 'susie_subprompt_plan') and planner.get('stage') == 'diffusion':
     return f"cotdiff-noS ({e['method']} method on the CoTDiffusion planner)"
   return e['method']
 

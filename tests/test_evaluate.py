@@ -941,3 +941,45 @@ def test_paired_figure_draws_each_interval_where_its_numbers_put_it(tmp_path):
   assert compare.main([str(pa), str(pa), '--png', str(png)]) == 0 and png.stat().st_size > 0
   assert compare.main([str(tmp_path / 'x.npz'), str(tmp_path / 'y.npz'), '--png', str(png)]) == 2
   assert compare.main([str(pa), str(tmp_path / 'missing.json')]) == 2   # a clear error, no traceback
+
+
+def test_planned_step_reads_the_row_of_the_steps_taken_and_keeps_the_last_one_after():
+  tokens = np.arange(2 * 4 * 3).reshape(2, 4, 3)
+  mask = np.zeros((2, 4, 3), bool)
+  mask[0, :2], mask[1, :1] = True, True        # episode 0: two planned steps; episode 1: one
+  planned = (tokens, tokens + 100, mask)
+  for steps, rows in (((0, 0), (0, 0)), ((1, 0), (1, 0)), ((1, 3), (1, 0)), ((7, 7), (1, 0))):
+    t, r, m = planner_lib.planned_step(planned, np.asarray(steps, np.int32))
+    np.testing.assert_array_equal(np.asarray(t), tokens[[0, 1], list(rows)])
+    np.testing.assert_array_equal(np.asarray(r), tokens[[0, 1], list(rows)] + 100)
+    assert np.asarray(m).all()
+
+
+def test_subprompts_decomposed_in_advance_follow_the_plan_not_the_state(setup):
+  # susie_subprompt re-plans each step's sub-prompt from the state; susie_subprompt_plan (the paper's
+  # setting) reads the oracle's decomposition made at reset by step count. After an oracle step the two
+  # agree; after a step that moves nothing, the re-planned one repeats while the planned one moves on.
+  env, models, _, _ = setup
+  live = planner_lib.make_closed_loop(env, models, 'susie_subprompt')
+  ahead = planner_lib.make_closed_loop(env, models, 'susie_subprompt_plan')
+  keys = rollouts.eval_keys('rearrange', 'L1', 0, 0, 8)
+  states = live.reset(keys)
+  planned = ahead.prepare(None, states, states.obs['rgb'])
+  two = np.flatnonzero(np.asarray(planned[2]).any(-1).sum(-1) >= 2)
+  assert two.size, 'some of 8 rearrange episodes move two objects'
+  same = lambda a, b: all(np.array_equal(np.asarray(x)[two], np.asarray(y)[two]) for x, y in zip(a, b))
+  first, second = (tuple(x[:, k] for x in planned) for k in (0, 1))
+  assert not same(first, second)
+  at_reset = live.step_subprompt(states)
+  assert same(ahead.step_subprompt(states, planned), at_reset)
+  assert same(at_reset, first)
+  after_oracle = live.step(states, live._oracle_action(states))
+  assert same(ahead.step_subprompt(after_oracle, planned), live.step_subprompt(after_oracle))
+  assert not same(live.step_subprompt(after_oracle), at_reset)
+  idle = np.zeros((keys.shape[0], 6), np.float32)
+  idle[:, [0, 3]] = 0.45   # pick and place on one spot far from every object: nothing moves
+  after_idle = live.step(states, idle)
+  assert same(live.step_subprompt(after_idle), at_reset)
+  assert same(ahead.step_subprompt(after_idle, planned), second)
+  with pytest.raises(ValueError, match='decomposed at reset'):
+    ahead.step_subprompt(states)

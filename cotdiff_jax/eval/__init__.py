@@ -66,7 +66,9 @@ def _ckpt_dir(c, which: str) -> str:
   stage = {'planner': 'diffusion', 'policy': 'policy', 'abstract': 'abstract'}[which]
   # The SuSIE rows use their own trained planner (experiments.train_all stage susie / susie_subprompt)
   # when there is one, else the CoTDiffusion planner with z_align dropped (said in the provenance).
-  candidates = ([c.method] if which == 'planner' and c.method in ('susie', 'susie_subprompt') else []) + [stage]
+  from cotdiff_jax import planner as planner_lib
+  own = planner_lib.PLANNER_STAGE.get(c.method) if which == 'planner' else None
+  candidates = ([own] if own else []) + [stage]
   for name in candidates:
     d = os.path.join(c.workdir, name, 'ckpt')
     if os.path.isdir(d):
