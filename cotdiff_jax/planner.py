@@ -43,9 +43,10 @@ from envs import rollout
 
 METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'oracle_subgoal')
 GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt', 'susie_subprompt_plan')
-# The methods that condition E on a sub-prompt, and which trained planner (train_all stage) they use.
-SUBPROMPT_METHODS = ('susie_subprompt', 'susie_subprompt_plan')
+# The SuSIE methods and the trained planner (train_all stage) each uses when the folder has one.
 PLANNER_STAGE = {'susie': 'susie', 'susie_subprompt': 'susie_subprompt', 'susie_subprompt_plan': 'susie_subprompt'}
+# The methods that condition E on a sub-prompt: those whose planner was trained on sub-prompts.
+SUBPROMPT_METHODS = tuple(m for m, stage in PLANNER_STAGE.items() if stage == 'susie_subprompt')
 # Parameter trees each method needs out of {'planner', 'policy', 'abstract'}.
 NEEDS = {'cotdiff': ('planner', 'policy'), 'abstract': ('abstract',), 'susie': ('planner', 'policy'),
          'susie_subprompt': ('planner', 'policy'), 'susie_subprompt_plan': ('planner', 'policy'),

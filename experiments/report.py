@@ -101,8 +101,9 @@ def method_label(e: dict) -> str:
   """The row's method as tables and figures name it. A SuSIE method run on a folder without a
   SuSIE-trained stage evaluates the CoTDiffusion planner with S's inputs dropped (evaluate's fallback):
   an inference-time ablation, which must not read as the paper's SuSIE row."""
+  from cotdiff_jax import planner as planner_lib
   planner = (e.get('models') or {}).get('planner') or {}
-  if e['method'] in ('susie', 'susie_subprompt', 'susie_subprompt_plan') and planner.get('stage') == 'diffusion':
+  if e['method'] in planner_lib.PLANNER_STAGE and planner.get('stage') == 'diffusion':
     return f"cotdiff-noS ({e['method']} method on the CoTDiffusion planner)"
   return e['method']
 
