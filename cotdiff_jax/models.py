@@ -43,7 +43,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from cotdiff_jax.diffusion import guidance, schedules
-from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, unet, vision
+from cotdiff_jax.nn import alignment, layers, mask_head, policy, prompt as prompt_lib, selector as selector_lib
+from cotdiff_jax.nn import unet, vision
 from envs.tabletop import assets, prompts
 
 
@@ -123,6 +124,9 @@ class Planner(nn.Module):
                           start_concat=bool(model_option(c, 'unet.start_concat')),
                           attn_impl=model_option(c, 'unet.attn_impl'))
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
+    depth = model_option(c, 'selector.depth')
+    self.selector = (selector_lib.StepSelector(model_option(c, 'selector.length'), c.vocab_size, depth, c.heads,
+                                               dt) if depth else None)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
     return policy.encode_prompt(self.vision, self.image_pool, self.prompt, self.cfg.prompt.max_images,
@@ -139,6 +143,22 @@ class Planner(nn.Module):
 
   def mask_logits(self, z_align):
     return self.mask_head(z_align)
+
+  def bank_tokens(self, bank_images):
+    """[B, Kb, V, H, W, 3] -> [B, Kb, D]: each bank image as one pooled V token (as a prompt image)."""
+    b, kb = bank_images.shape[:2]
+    flat = bank_images.reshape((b * kb,) + bank_images.shape[2:])
+    return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
+
+  def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False):
+    """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
+    a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
+    module too, which a sub-prompt planner's E never reads."""
+    if self.selector is None:
+      raise ValueError('this planner has no step selector (model config selector.depth=0)')
+    sg = jax.lax.stop_gradient
+    z = z_align if through_align else sg(z_align)
+    return self.selector(z, sg(ptok), pmask, sg(self.bank_tokens(bank_images)), bank_mask)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -165,6 +185,8 @@ class Planner(nn.Module):
     za = self.align_tokens(x0, xi, ptok, pmask)
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
     scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
+    if self.selector is not None:
+      self.select(za, ptok, pmask, bank_images, bank_mask)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -287,6 +309,20 @@ class Models:
   def align_apply(self, params, x0, xi, prompt: Prompt):
     return self.condition(params, x0, xi, prompt).z_align
 
+  def has_selector(self) -> bool:
+    return bool(model_option(self.cfg, 'selector.depth'))
+
+  def select_logits(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None,
+                    through_align: bool = False) -> dict:
+    """The step selector's {'tokens' [B, Ls, vocab], 'ref' [B, Ls, 1+K]} from S(x_0, x_i, P)."""
+    cond = self.condition(params, x0, xi, prompt, context)
+    return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
+                       prompt.bank_mask, through_align, method=Planner.select)
+
+  def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
+    """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""
+    return selector_lib.decode_subprompt(self.select_logits(params, x0, xi, prompt, context))
+
   def mask_logits(self, params, z_align):
     return self._apply(params, z_align, method=Planner.mask_logits)
 
@@ -362,7 +398,8 @@ ABSENT_MEANS = {
     'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
-    'abstract.width': 0, **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
+    'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8,
+    **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 
 
 def with_reference_kernels(cfg):
@@ -380,7 +417,7 @@ def model_option(cfg, dotted: str):
   """The value of an ABSENT_MEANS key ('part.key') in a model config (ConfigDict or dict), or what its
   absence means."""
   part, key = dotted.split('.')
-  return cfg[part].get(key, ABSENT_MEANS[dotted])
+  return (cfg.get(part) or {}).get(key, ABSENT_MEANS[dotted])
 
 
 def fill_absent(model: dict) -> dict:
@@ -388,6 +425,8 @@ def fill_absent(model: dict) -> dict:
   out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in model.items()}
   for dotted, value in ABSENT_MEANS.items():
     part, key = dotted.split('.')
+    if part == 'selector' and part not in out:   # a section added whole (session 48)
+      out[part] = {}
     if isinstance(out.get(part), dict) and key not in out[part]:
       out[part][key] = value
   return out

@@ -17,6 +17,9 @@ Methods (the rows of the paper's Tables 1-2):
                    step (the last one after the oracle is done), so no feedback from what really happened;
                    the paper's "SuSIE + sub-prompts" setting, where susie_subprompt's re-planning also says
                    how to recover
+  select_subprompt the sub-prompt planner prompted with the sub-prompt its step selector predicts from
+                   S(x_0, x_i, P) (nn/selector.py): no privileged input, the step chosen from the prompt and
+                   the frames and then drawn; not in the paper
   oracle_subgoal   the oracle re-plans from the current state, the env simulates that primitive from a copy
                    of the state, and its rendered result is the subgoal; F still sees images only
 
@@ -41,15 +44,20 @@ from cotdiff_jax.diffusion import guidance, samplers, targets
 from cotdiff_jax.nn import layers
 from envs import rollout
 
-METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'oracle_subgoal')
-GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt', 'susie_subprompt_plan')
-# The SuSIE methods and the trained planner (train_all stage) each uses when the folder has one.
-PLANNER_STAGE = {'susie': 'susie', 'susie_subprompt': 'susie_subprompt', 'susie_subprompt_plan': 'susie_subprompt'}
-# The methods that condition E on a sub-prompt: those whose planner was trained on sub-prompts.
-SUBPROMPT_METHODS = tuple(m for m, stage in PLANNER_STAGE.items() if stage == 'susie_subprompt')
+METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'select_subprompt',
+           'oracle_subgoal')
+GENERATIVE = ('cotdiff', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'select_subprompt')
+# The methods with a planner of their own and the train_all stage that makes it (used when the folder
+# has one).
+PLANNER_STAGE = {'susie': 'susie', 'susie_subprompt': 'susie_subprompt', 'susie_subprompt_plan': 'susie_subprompt',
+                 'select_subprompt': 'select'}
+# The methods that condition E on a sub-prompt: those whose planner's E was trained on sub-prompts (a
+# 'select' planner is a susie_subprompt one with a step selector added).
+SUBPROMPT_METHODS = tuple(m for m, stage in PLANNER_STAGE.items() if stage in ('susie_subprompt', 'select'))
 # Parameter trees each method needs out of {'planner', 'policy', 'abstract'}.
 NEEDS = {'cotdiff': ('planner', 'policy'), 'abstract': ('abstract',), 'susie': ('planner', 'policy'),
          'susie_subprompt': ('planner', 'policy'), 'susie_subprompt_plan': ('planner', 'policy'),
+         'select_subprompt': ('planner', 'policy'),
          'oracle_subgoal': ('policy',)}
 _ALIGN = guidance.COND_NAMES.index('align')
 
@@ -269,7 +277,8 @@ class ClosedLoop:
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
       if method in SUBPROMPT_METHODS:
-        sub = self.step_subprompt(states, context)
+        sub = (m.select_subprompt(params['planner'], x0, obs, episode_prompt(states))
+               if method == 'select_subprompt' else self.step_subprompt(states, context))
         prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:
         prompt = episode_prompt(states)

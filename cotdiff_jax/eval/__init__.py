@@ -167,6 +167,10 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
   # reference ones, the same maths: they run on a CPU, and every evaluation before was measured on them.
   model_cfg = models_lib.with_reference_kernels(model_cfg)
   models = models_lib.make_models(model_cfg)
+  if c.get('method') == 'select_subprompt' and 'planner' in trees and not models.has_selector():
+    raise ValueError(f"--method select_subprompt needs a planner with a step selector (train_all --stages "
+                     f"select); {loaded['planner'][0] or 'the fresh planner'} has none (model config "
+                     'selector.depth=0)')
   params, prov = {}, {}
   for which, (d, p, meta) in loaded.items():
     if which not in trees:

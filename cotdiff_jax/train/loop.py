@@ -125,6 +125,16 @@ def _without_free_model_fields(meta: dict, other_variant: bool = False) -> dict:
   return dict(meta, model_config=model)
 
 
+def _as_selector_start(old: dict, want: dict):
+  """A 'select' run starts from a stage-2 planner (or a 'select' one) and adds its selector: compared
+  as that stage, without the selector's config."""
+  if want.get('stage') != 'select':
+    return old, want
+  drop = lambda m: {k: v for k, v in (m.get('model_config') or {}).items() if k != 'selector'}
+  stage = old.get('stage') if old.get('stage') in ('diffusion', 'select') else 'diffusion'
+  return dict(old, model_config=drop(old)), dict(want, stage=stage, model_config=drop(want))
+
+
 def load_init_from(c, params, meta: dict):
   """(params, notes): the stage's tree replaced by the EMA weights of c.init_from, cast to the dtypes of
   the fresh tree (a bf16 release continues in fp32)."""
@@ -138,8 +148,11 @@ def load_init_from(c, params, meta: dict):
   old_cmp = dict(old, model_config=grow.without_grown(old.get('model_config') or {}, switches))
   want_cmp = dict(want, model_config=grow.without_grown(want.get('model_config') or {}, switches))
   other = bool(c.get('init_from_other_variant'))
+  old_cmp, want_cmp = _as_selector_start(old_cmp, want_cmp)
   free = lambda m: _without_free_model_fields(_env_without_version(m), other)
   checkpoint.check_compatible(free(old_cmp), free(want_cmp), init_from_fields(c))
+  if want.get('stage') == 'select' and 'selector' not in loaded:
+    loaded = dict(loaded, selector=jax.device_get(params['selector']))   # a new head on trained weights
   if switches:
     params = jax.tree.map(jnp.asarray, grow.grow_params(params, loaded, want['model_config'], switches))
   else:
@@ -197,6 +210,8 @@ def init_stage_params(c, stage: str, models, model_cfg, meta: dict):
     else:
       params, notes = load_stage1(s1, params, meta)
       freeze = bool(c.diffusion.freeze_align)
+  if stage == 'select':
+    freeze = not c.select.get('train_align', False)
   return params, stages.trainable_mask(stage, params, freeze), notes
 
 

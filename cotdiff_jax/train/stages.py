@@ -5,6 +5,8 @@
   'diffusion' stage 2: E trained with Eq. 2's forward and backward terms (each switchable), S loaded
               from stage 1 and frozen or fine-tuned.
   'policy'    F: (x_i, x_{i+1}) -> oracle primitive, or the abstract baseline (prompt, x_i) -> primitive.
+  'select'    the step selector (nn/selector.py), a head on a trained planner's S: (x_0, x_i, P) -> the
+              step's sub-prompt, cross-entropy against the rollouts' sub-prompts; the rest of the tree frozen.
 
 Every loss has the update's signature loss_fn(params, batch, rng) -> (loss, aux) with `batch` a
 transition batch of cotdiff_jax.data and `params` the stage's tree (`init_params`).
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 
 from cotdiff_jax.diffusion import losses
 from cotdiff_jax.models import Prompt, pad_prompt
-from cotdiff_jax.nn import policy, vision
+from cotdiff_jax.nn import policy, selector, vision
 
 # The planner's sub-trees that make up S (and D): stage 1 trains them, stage 2 loads them. 'image_grid'
 # exists only with model prompt.image_grid set.
@@ -26,7 +28,7 @@ ALIGN_PARTS = ('vision', 'image_pool', 'image_grid', 'prompt', 'align', 'mask_he
 
 def stage_tree(stage: str, policy_head: str = 'policy') -> str:
   """Which of models.init's trees ('planner', 'policy', 'abstract') a stage trains."""
-  return 'planner' if stage in ('align', 'diffusion') else policy_head
+  return 'planner' if stage in ('align', 'diffusion', 'select') else policy_head
 
 
 def init_params(models, key, stage: str, policy_head: str = 'policy'):
@@ -43,6 +45,8 @@ def trainable_mask(stage: str, params, freeze_align: bool = True):
     return mark(lambda k: k in ALIGN_PARTS)
   if stage == 'diffusion' and freeze_align:
     return mark(lambda k: k not in ALIGN_PARTS)
+  if stage == 'select':   # freeze_align=False: S's alignment module too (make_select_loss's through_align)
+    return mark(lambda k: k == 'selector' or (k == 'align' and not freeze_align))
   return jax.tree.map(lambda _: True, params)
 
 
@@ -144,6 +148,18 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
   return loss_fn
 
 
+def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = False):
+  """The step selector against the step's sub-prompt (selector.selector_loss), from S(x_0, x_i, P);
+  through_align: the gradient reaches S's alignment module (which trainable_mask then trains)."""
+  def loss_fn(params, batch, rng):
+    del rng
+    logits = models.select_logits(params, batch['x0'], batch['xi'], Prompt.from_batch(batch),
+                                  through_align=through_align)
+    return selector.selector_loss(logits, batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
+                                  ref_weight)
+  return loss_fn
+
+
 def policy_subgoal(batch: dict, rng, imagined: float):
   """F's subgoal per example: the planner's (batch['ximag']) with probability `imagined`, else the true
   x_{i+1}. Why: in the closed loop F acts on the planner's subgoals, which at small scale are blurred
@@ -190,7 +206,9 @@ def make_loss(stage: str, models, c):
                                mask_bce_weight=c.align.bce_weight, mask_dice_weight=c.align.dice_weight)
   if stage == 'policy':
     return make_policy_loss(models, c.policy.head, float(c.policy.get('imagined', 0.0)))
-  raise ValueError(f"stage must be 'align', 'diffusion' or 'policy', got {stage!r}")
+  if stage == 'select':
+    return make_select_loss(models, float(c.select.ref_weight), bool(c.select.get('train_align', False)))
+  raise ValueError(f"stage must be 'align', 'diffusion', 'policy' or 'select', got {stage!r}")
 
 
 def ema_decay(stage: str, c) -> float:

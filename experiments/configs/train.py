@@ -20,7 +20,7 @@ from envs.tabletop import config as envcfg
 from experiments.configs import model as model_configs
 
 PRESETS = ('tiny', 'gpu')
-STAGES = ('align', 'diffusion', 'policy')
+STAGES = ('align', 'diffusion', 'policy', 'select')
 POLICY_HEADS = ('policy', 'abstract')
 SOURCES = ('auto', 'ondevice', 'dataset', 'synthetic')
 # Stage-2 variants: CoTDiffusion, and the SuSIE-style baselines (the same E trained without the
@@ -86,6 +86,12 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # (the dataset's planner_subgoals, experiments.imagine_subgoals) instead of the true next keyframe;
   # 0 = the paper's recipe (true keyframes only).
   c.policy = ml_collections.ConfigDict(dict(head='policy', ema_decay=0.99, imagined=0.0))
+  # The step selector (stage 'select', nn/selector.py): a head on the S of the planner named by init_from
+  # (a susie_subprompt planner, whose E draws the sub-prompts it predicts); ref_weight weighs the bank-slot
+  # term against the word term; train_align: S's alignment module is fine-tuned with it (E of a sub-prompt
+  # planner never reads S; V and the prompt encoder, which E reads, stay frozen either way). The head's
+  # size is the model config's selector.depth.
+  c.select = ml_collections.ConfigDict(dict(ema_decay=0.99, ref_weight=1.0, train_align=False))
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
@@ -109,11 +115,12 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
     c.diffusion.grid_every = 2000
     c.diffusion.grid_episodes = 4
     c.policy.ema_decay = 0.999
+    c.select.ema_decay = 0.999
   return c
 
 
 # experiments.train_all's stages: the three loop stages plus the baselines trained by the same loop.
-PIPELINE_STAGES = ('policy', 'align', 'diffusion', 'abstract', 'susie', 'susie_subprompt')
+PIPELINE_STAGES = ('policy', 'align', 'diffusion', 'abstract', 'susie', 'susie_subprompt', 'select')
 
 
 def pipeline_stage(c, name: str, steps: int | None = None):
@@ -137,7 +144,28 @@ def pipeline_stage(c, name: str, steps: int | None = None):
     return 'diffusion', s
   if name == 'policy':
     s.policy.head = 'policy'
+  if name == 'select':
+    s.diffusion.variant = 'susie_subprompt'   # the E its sub-prompts go to (validate_select)
+    if not s.model.selector.depth:
+      s.model.selector.depth = 2
   return name, s
+
+
+def validate_select(c, bad) -> None:
+  """Stage 'select': a selector to train, on the S of trained weights, for a sub-prompt-trained E."""
+  sel = c.model.get('selector') or {}
+  if not sel.get('depth', 0):
+    bad('model.selector.depth', sel.get('depth', 0), "[1, 4] for stage 'select' (0 = no selector to train)")
+  if sel.get('length', 8) != c.env.subprompt_len:
+    bad('model.selector.length', sel.get('length'), f'equal to env.subprompt_len={c.env.subprompt_len}')
+  if not c.init_from:
+    bad('init_from', c.init_from, "a susie_subprompt planner checkpoint or release for stage 'select' (the "
+        'selector is a head on its trained S, and its E draws the predicted sub-prompts)')
+  if c.diffusion.variant != 'susie_subprompt':
+    bad('diffusion.variant', c.diffusion.variant, "'susie_subprompt' for stage 'select' (the E that draws "
+        'the predicted sub-prompts was trained on sub-prompts)')
+  if not 0 <= c.select.ref_weight <= 100:
+    bad('select.ref_weight', c.select.ref_weight, '[0, 100]')
 
 
 def validate_imagined(c, bad) -> None:
@@ -248,7 +276,9 @@ def validate(c, stage: str | None = None) -> None:
   if c.policy.head not in POLICY_HEADS:
     bad('policy.head', c.policy.head, POLICY_HEADS)
   validate_imagined(c, bad)
-  for sec in ('align', 'diffusion', 'policy'):
+  if stage == 'select':
+    validate_select(c, bad)
+  for sec in ('align', 'diffusion', 'policy', 'select'):
     if not 0.0 <= c[sec].ema_decay < 1.0:
       bad(f'{sec}.ema_decay', c[sec].ema_decay, '[0, 1)')
   resolve(c)

@@ -1,0 +1,93 @@
+"""The step selector: which step comes next, said as a sub-prompt, read off S's tokens.
+
+Why: with the benchmark's privileged sub-prompts the same E and F solve 80% of L1 against CoTDiffusion's
+63% (docs/results.md, session 47): what holds CoTDiffusion back is choosing the next step from the whole
+prompt, not drawing or executing it. The selector makes that choice an explicit, supervised output: from
+S(x_0, x_i, P), the encoded prompt and the images of the object bank it predicts the step's sub-prompt
+("put {obj} into {base} .") position by position, trained on the sub-prompts the oracle's rollouts carry.
+E (trained on sub-prompts) then draws the subgoal the predicted sub-prompt names. Not in the paper.
+
+Inputs (D width; Na = S's tokens, L' = encoded prompt tokens, Kb = 1+K bank slots, Ls = sub-prompt length):
+  z_align [B, Na, D], prompt [B, L', D] with mask [B, L'], bank [B, Kb, D] (one pooled V token per bank
+  image) with bank_mask [B, Kb].
+Output: {'tokens': f32 [B, Ls, vocab] word logits (PAD where the sub-prompt has ended),
+         'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>)}.
+A pointer, not a class per slot index: a slot index means a different object in every episode, the
+bank image is what says which one it is.
+"""
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from cotdiff_jax.nn import layers
+from cotdiff_jax.nn.prompt import IMG
+
+PAD = 0      # prompts.PAD; duplicated to keep nn/ free of env imports at module load (a test checks both)
+NEG = -1e9   # logit of a bank slot that holds no image
+
+
+class StepSelector(nn.Module):
+  length: int
+  vocab_size: int
+  depth: int
+  heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask):
+    b, na, d = z_align.shape
+    chex.assert_shape(prompt, (b, None, d))
+    chex.assert_shape(bank, (b, None, d))
+    chex.assert_shape(bank_mask, bank.shape[:2])
+    queries = self.param('queries', nn.initializers.normal(0.02), (self.length, d), jnp.float32)
+    seg = self.param('segment_embed', nn.initializers.normal(0.02), (4, d), jnp.float32)
+    dt = self.dtype
+    q = jnp.broadcast_to(queries + seg[0], (b, self.length, d)).astype(dt)
+    x = jnp.concatenate([q, (z_align + seg[1]).astype(dt), (prompt + seg[2]).astype(dt),
+                         (bank + seg[3]).astype(dt)], 1)
+    mask = jnp.concatenate([jnp.ones((b, self.length + na), bool), prompt_mask, bank_mask], 1)
+    x = layers.Fusion(self.depth, self.heads, dt)(layers.zero_padding(x, mask), mask)
+    qo, bo = x[:, :self.length], x[:, -bank.shape[1]:]
+    words = nn.Dense(self.vocab_size, dtype=dt, name='word_head')(qo)
+    key = nn.Dense(d, dtype=dt, name='ref_query')(qo)
+    slot = nn.Dense(d, dtype=dt, name='ref_key')(bo)
+    ref = jnp.einsum('bld,bkd->blk', key, slot).astype(jnp.float32) / jnp.sqrt(float(d))
+    ref = jnp.where(bank_mask[:, None, :], ref, NEG)
+    return {'tokens': words.astype(jnp.float32), 'ref': ref}
+
+
+def decode_subprompt(logits: dict):
+  """(tokens, img_ref, mask) i32/i32/bool [B, Ls]: the most likely word at each position, cut at the first
+  PAD (a sub-prompt has no gaps), and for each <img> the most likely bank slot (-1 elsewhere)."""
+  tokens = jnp.argmax(logits['tokens'], -1).astype(jnp.int32)
+  mask = jnp.cumsum(tokens == PAD, axis=-1) == 0
+  tokens = jnp.where(mask, tokens, PAD)
+  ref = jnp.where(tokens == IMG, jnp.argmax(logits['ref'], -1), -1).astype(jnp.int32)
+  return tokens, ref, mask
+
+
+def selector_loss(logits: dict, tokens, img_ref, mask, ref_weight: float = 1.0):
+  """(loss, metrics) against the rollouts' sub-prompts (tokens / img_ref / mask [B, Ls]): cross-entropy of
+  the word at every position (PAD after the end), plus ref_weight x that of the bank slot at each <img>.
+  metrics: word_acc (positions), ref_acc (<img> positions) and exact (whole sub-prompts right, which is
+  what E is shown)."""
+  b, ls = tokens.shape
+  chex.assert_shape(logits['tokens'], (b, ls, None))
+  chex.assert_shape(logits['ref'], (b, ls, None))
+  target = jnp.where(mask, tokens, PAD)
+  word_ce = optax.softmax_cross_entropy_with_integer_labels(logits['tokens'], target)
+  is_ref = mask & (tokens == IMG)
+  ref_target = jnp.clip(img_ref, 0, logits['ref'].shape[-1] - 1)
+  ref_ce = optax.softmax_cross_entropy_with_integer_labels(logits['ref'], ref_target)
+  n_ref = jnp.maximum(is_ref.sum(), 1)
+  loss = word_ce.mean() + ref_weight * jnp.sum(jnp.where(is_ref, ref_ce, 0.0)) / n_ref
+  pred_tok, pred_ref, _ = decode_subprompt(logits)
+  word_ok = pred_tok == target
+  ref_ok = pred_ref == jnp.where(is_ref, img_ref, -1)
+  metrics = {'word_acc': word_ok.mean(), 'ref_acc': jnp.sum(ref_ok & is_ref) / n_ref,
+             'exact': jnp.mean(jnp.all(word_ok & ref_ok, axis=-1))}
+  return loss, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
