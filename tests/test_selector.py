@@ -47,6 +47,9 @@ def test_decoding_gives_the_subprompt_back_and_the_loss_scores_it():
   params = masked.init(jax.random.key(1), z, p, jnp.ones((b, 3), bool), bank, bank_mask)
   out = masked.apply(params, z, p, jnp.ones((b, 3), bool), bank, bank_mask)
   assert np.all(np.asarray(out['ref'])[..., [2, 4]] == selector.NEG)
+  from envs.tabletop import config as envcfg
+  biggest = max(1 + s['pickable'] + s['fixture'] for s in envcfg.FAMILY_SLOTS.values())
+  assert biggest <= selector.MAX_SLOTS, 'every family bank fits the slot embedding'
 
 
 def _fixed_batch(c, model_cfg, slots=4):

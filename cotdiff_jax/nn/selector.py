@@ -13,7 +13,9 @@ Inputs (D width; Na = S's tokens, L' = encoded prompt tokens, Kb = 1+K bank slot
 Output: {'tokens': f32 [B, Ls, vocab] word logits (PAD where the sub-prompt has ended),
          'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>)}.
 A pointer, not a class per slot index: a slot index means a different object in every episode, the
-bank image is what says which one it is.
+bank image is what says which one it is. Each bank token also carries a learned embedding of its slot
+index, because the oracle breaks ties by it (same_texture and same_shape move the lowest-index object
+still to do): without it the target among equally valid objects is noise to the head.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ from cotdiff_jax.nn.prompt import IMG
 
 PAD = 0      # prompts.PAD; duplicated to keep nn/ free of env imports at module load (a test checks both)
 NEG = -1e9   # logit of a bank slot that holds no image
+MAX_SLOTS = 16   # bank slots the slot-index embedding covers (the benchmark's largest bank, reasoning's, holds 13)
 
 
 class StepSelector(nn.Module):
@@ -45,17 +48,21 @@ class StepSelector(nn.Module):
     chex.assert_shape(bank_mask, bank.shape[:2])
     queries = self.param('queries', nn.initializers.normal(0.02), (self.length, d), jnp.float32)
     seg = self.param('segment_embed', nn.initializers.normal(0.02), (4, d), jnp.float32)
+    kb = bank.shape[1]
+    if kb > MAX_SLOTS:
+      raise ValueError(f'the bank holds {kb} slots; the step selector covers at most {MAX_SLOTS}')
+    slot = self.param('slot_embed', nn.initializers.normal(0.02), (MAX_SLOTS, d), jnp.float32)[:kb]
     dt = self.dtype
     q = jnp.broadcast_to(queries + seg[0], (b, self.length, d)).astype(dt)
     x = jnp.concatenate([q, (z_align + seg[1]).astype(dt), (prompt + seg[2]).astype(dt),
-                         (bank + seg[3]).astype(dt)], 1)
+                         (bank + seg[3] + slot).astype(dt)], 1)
     mask = jnp.concatenate([jnp.ones((b, self.length + na), bool), prompt_mask, bank_mask], 1)
     x = layers.Fusion(self.depth, self.heads, dt)(layers.zero_padding(x, mask), mask)
-    qo, bo = x[:, :self.length], x[:, -bank.shape[1]:]
+    qo, bo = x[:, :self.length], x[:, -kb:]
     words = nn.Dense(self.vocab_size, dtype=dt, name='word_head')(qo)
     key = nn.Dense(d, dtype=dt, name='ref_query')(qo)
-    slot = nn.Dense(d, dtype=dt, name='ref_key')(bo)
-    ref = jnp.einsum('bld,bkd->blk', key, slot).astype(jnp.float32) / jnp.sqrt(float(d))
+    keys = nn.Dense(d, dtype=dt, name='ref_key')(bo)
+    ref = jnp.einsum('bld,bkd->blk', key, keys).astype(jnp.float32) / jnp.sqrt(float(d))
     ref = jnp.where(bank_mask[:, None, :], ref, NEG)
     return {'tokens': words.astype(jnp.float32), 'ref': ref}
 
