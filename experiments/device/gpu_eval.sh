@@ -14,7 +14,7 @@ for m in $METHODS; do
   L=$(( $(left) - 40 )); [ $L -lt 60 ] && break
   # A stage that training could only bring back unfinished is evaluated as it is (its manifest says the
   # step), named through the eval config's ckpt paths so that the release dir stays as train_all wrote it.
-  P=diffusion; case $m in susie*) P=$m;; esac
+  P=diffusion; case $m in susie*) P=$m;; select*) P=select;; esac
   CKPT=""
   for pair in $P:planner abstract:abstract policy:policy; do   # <stage>:<eval ckpt key>
     s=${pair%%:*}; r=$REL/${s}_partial
