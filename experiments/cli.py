@@ -123,6 +123,38 @@ def run(main) -> None:
   app.run(quiet_main)
 
 
+class OracleDiagnosticFlags:
+  """The flags every offline diagnostic over oracle episodes shares (experiments/diagnostics): --task,
+  --episodes, --seed and --split (which oracle episodes), --ckpt_dir, --json; each attribute a FlagHolder."""
+
+  def __init__(self, task: str, ckpt_help: str, episodes: int = 50,
+               episodes_help: str = 'oracle episodes per task (one batch)'):
+    # Registered as the calling module's own flags, so that its --help lists them (absl names the main
+    # module by sys.argv[0]).
+    name = sys._getframe(1).f_globals['__name__']
+    mod = {'module_name': sys.argv[0] if name == '__main__' else name}
+    self.task = flags.DEFINE_string('task', task, "task, comma list, family or 'all'", **mod)
+    self.episodes = flags.DEFINE_integer('episodes', episodes, episodes_help, **mod)
+    self.seed = flags.DEFINE_integer('seed', 7, 'seed stream of --split', **mod)
+    self.split = flags.DEFINE_enum('split', 'eval', ['eval', 'train'],
+                                   'which split the oracle episodes come from', **mod)
+    self.ckpt_dir = flags.DEFINE_string('ckpt_dir', None, ckpt_help, **mod)
+    self.json = flags.DEFINE_string('json', None, 'write the rows here', **mod)
+
+  def config(self, c):
+    """diagnostic_config of these flags' values."""
+    return diagnostic_config(c, self.task.value, self.episodes.value, self.ckpt_dir.value)
+
+  def write_rows(self, c, rows: list, prov: dict, **extra) -> None:
+    """The rows as JSON at --json (when given), with provenance, the episodes and the planner's origin."""
+    if not self.json.value:
+      return
+    write_json(self.json.value, {**provenance(), 'split': self.split.value, 'seed': self.seed.value,
+                                 'episodes_per_task': c.episodes, 'planner': prov['planner'], **extra,
+                                 'rows': rows})
+    print(f'wrote {self.json.value}')
+
+
 def diagnostic_config(c, task: str, episodes: int, ckpt_dir):
   """The eval config of an offline diagnostic (experiments/diagnostics): one batch of `episodes` oracle
   episodes per task of the --task spec, checkpoints from ckpt_dir; validated before any work."""

@@ -11,22 +11,15 @@ data it was trained on and on the eval split side by side.
 """
 from __future__ import annotations
 
-from absl import flags
-
 from experiments import cli
 
 _CONFIG = cli.define_config('eval')
-_TASK = flags.DEFINE_string('task', 'family:reasoning', "task, comma list, family or 'all'")
-_EPISODES = flags.DEFINE_integer('episodes', 50, 'oracle episodes per task (one batch)')
-_SEED = flags.DEFINE_integer('seed', 7, 'seed stream of --split')
-_SPLIT = flags.DEFINE_enum('split', 'eval', ['eval', 'train'], 'which split the oracle episodes come from')
-_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with a diffusion stage')
-_JSON = flags.DEFINE_string('json', None, 'write the rows here')
+_FLAGS = cli.OracleDiagnosticFlags('family:reasoning', 'training workdir or release dir with a diffusion stage')
 
 
 def main(argv):
   del argv
-  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
+  c = _FLAGS.config(_CONFIG.value)
   from experiments.configs import eval as eval_configs
   import jax
   import numpy as np
@@ -40,7 +33,8 @@ def main(argv):
   targets = jax.jit(lambda m: vision.patch_change_target(m, patch) > 0.5)
   rows = []
   for task in c.tasks:
-    chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, task, c.level), task, _SPLIT.value, _SEED.value)
+    env = eval_configs.make_eval_env(c, task, c.level)
+    chain = cli.oracle_chains(c, env, task, _FLAGS.split.value, _FLAGS.seed.value)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
     pred, truth = [], []
@@ -53,10 +47,7 @@ def main(argv):
     print(f"[mask_iou] {task}: IoU {row['iou']:.3f}, recall {row['recall']:.3f}, precision "
           f"{row['precision']:.3f}, patches marked {row['pred_fraction']:.3f} (true {row['true_fraction']:.3f}), "
           f"steps {row['n']}", flush=True)
-  if _JSON.value:
-    cli.write_json(_JSON.value, {**cli.provenance(), 'split': _SPLIT.value, 'seed': _SEED.value,
-                                 'episodes_per_task': c.episodes, 'planner': prov['planner'], 'rows': rows})
-    print(f'wrote {_JSON.value}')
+  _FLAGS.write_rows(c, rows, prov)
 
 
 if __name__ == '__main__':

@@ -26,19 +26,15 @@ from cotdiff_jax import eval as evallib
 from experiments import cli
 
 _CONFIG = cli.define_config('eval')
-_TASK = flags.DEFINE_string('task', 'family:constraints', "task, comma list, family or 'all'")
-_EPISODES = flags.DEFINE_integer('episodes', 50, 'eval episodes per task (one batch)')
-_SEED = flags.DEFINE_integer('seed', 7, 'seed stream of --split')
-_CKPT = flags.DEFINE_string('ckpt_dir', None, 'training workdir or release dir with the planner and F')
+_FLAGS = cli.OracleDiagnosticFlags('family:constraints', 'training workdir or release dir with the planner and F',
+                                   episodes_help='eval episodes per task (one batch)')
 _POLICY = flags.DEFINE_multi_string('policy_dir', [], 'F from here instead of --ckpt_dir (repeatable)')
-_SPLIT = flags.DEFINE_enum('split', 'eval', ['eval', 'train'], 'which split the oracle episodes come from')
 _TOL = flags.DEFINE_float('tol', 0.03, 'm: a start or end this close to the oracle\'s counts as right')
-_JSON = flags.DEFINE_string('json', None, 'write the rows here')
 
 
 def main(argv):
   del argv
-  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
+  c = _FLAGS.config(_CONFIG.value)
   from experiments.configs import eval as eval_configs
   missing = [d for d in _POLICY.value if not os.path.isdir(d)]
   if missing:
@@ -61,11 +57,11 @@ def main(argv):
     policies.append((d or c.workdir, m, p['policy'], pv['policy']))
   settings = evallib.settings_from_config(c)
   generate = chainlib.make_generator(models, settings)
-  keys = chainlib.sampler_keys(_SEED.value, 0, c.episodes)
+  keys = chainlib.sampler_keys(_FLAGS.seed.value, 0, c.episodes)
   rows = []
   for task in c.tasks:
     env = eval_configs.make_eval_env(c, task, c.level)
-    chain = cli.oracle_chains(c, env, task, _SPLIT.value, _SEED.value)
+    chain = cli.oracle_chains(c, env, task, _FLAGS.split.value, _FLAGS.seed.value)
     gen = generate(params['planner'], chain, keys, 'teacher_forced')
     valid = np.asarray(chain['action_valid']).astype(bool)
     frames = np.asarray(chain['frames'])
@@ -83,12 +79,12 @@ def main(argv):
         print(f"[policy_on_subgoals] {task} F {name} {source:7s}: start {row['start_median']:.3f} m, end "
               f"{row['end_median']:.3f} m (medians), both within {_TOL.value} m {row['both_within_tol']:.1%}, "
               f"n {row['n']}", flush=True)
-  if _JSON.value:
-    cli.write_json(_JSON.value, {**cli.provenance(), 'split': _SPLIT.value, 'eval_seed': _SEED.value,
+  if _FLAGS.json.value:
+    cli.write_json(_FLAGS.json.value, {**cli.provenance(), 'split': _FLAGS.split.value, 'eval_seed': _FLAGS.seed.value,
                                  'episodes_per_task': c.episodes, 'tol': _TOL.value,
                                  'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
                                  'rows': rows})
-    print(f'wrote {_JSON.value}')
+    print(f'wrote {_FLAGS.json.value}')
 
 
 if __name__ == '__main__':

@@ -11,22 +11,15 @@ selector's accuracy where its inputs are the benchmark's own.
 """
 from __future__ import annotations
 
-from absl import flags
-
 from experiments import cli
 
 _CONFIG = cli.define_config('eval')
-_TASK = flags.DEFINE_string('task', 'family:reasoning', "task, comma list, family or 'all'")
-_EPISODES = flags.DEFINE_integer('episodes', 100, 'oracle episodes per task (one batch)')
-_SEED = flags.DEFINE_integer('seed', 7, 'seed stream of --split')
-_SPLIT = flags.DEFINE_enum('split', 'eval', ['eval', 'train'], 'which split the oracle episodes come from')
-_CKPT = flags.DEFINE_string('ckpt_dir', None, 'release or checkpoint dir of a planner with a step selector')
-_JSON = flags.DEFINE_string('json', None, 'write the rows here')
+_FLAGS = cli.OracleDiagnosticFlags('family:reasoning', 'release or checkpoint dir of a planner with a step selector', 100)
 
 
 def main(argv):
   del argv
-  c = cli.diagnostic_config(_CONFIG.value, _TASK.value, _EPISODES.value, _CKPT.value)
+  c = _FLAGS.config(_CONFIG.value)
   c.method = 'select_subprompt'
   from experiments.configs import eval as eval_configs
   import jax
@@ -39,7 +32,8 @@ def main(argv):
       models.select_logits(p, x0, xi, pr), t, r, m)[1])
   rows = []
   for task in c.tasks:
-    chain = cli.oracle_chains(c, eval_configs.make_eval_env(c, task, c.level), task, _SPLIT.value, _SEED.value)
+    env = eval_configs.make_eval_env(c, task, c.level)
+    chain = cli.oracle_chains(c, env, task, _FLAGS.split.value, _FLAGS.seed.value)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
     sums, n = {}, 0
@@ -59,10 +53,7 @@ def main(argv):
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
           f"bank slots {row['ref_acc']:.3f}, steps {n}", flush=True)
-  if _JSON.value:
-    cli.write_json(_JSON.value, {**cli.provenance(), 'split': _SPLIT.value, 'seed': _SEED.value,
-                                 'episodes_per_task': c.episodes, 'planner': prov['planner'], 'rows': rows})
-    print(f'wrote {_JSON.value}')
+  _FLAGS.write_rows(c, rows, prov)
 
 
 if __name__ == '__main__':
