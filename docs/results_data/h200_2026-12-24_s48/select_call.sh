@@ -9,7 +9,7 @@ CALL=${1:-520}; T0=$(date +%s); source experiments/device/setup.sh
 B="--config.model.abstract.spatial=True --config.model.unet.scene_concat=True \
   --config.init_from=runs/gpu_subprompt_release/susie_subprompt --config.data.seed=5 \
   --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',) $XFLAGS"
-PACK_CACHE=0 NAME=gpu_select STEPS=select=${STEPS:-1500} EXTRA="$B --config.data.refresh_every=${STEPS:-1500} --stages select" \
+N=${STEPS:-1500}; PACK_CACHE=0 NAME=gpu_select STEPS=select=$N EXTRA="$B --config.data.refresh_every=$N --stages select" \
   bash experiments/device/gpu_train.sh $(( CALL * ${SHARE:-55} / 100 ))
 L=$(( CALL - ($(date +%s) - T0) ))
 TL=pick_in_order_then_restore,same_shape,manipulate_old_neighbor,rearrange_then_restore,same_texture,rearrange,sweep_without_touching,sweep_without_exceeding
