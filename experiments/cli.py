@@ -145,6 +145,12 @@ class OracleDiagnosticFlags:
     """diagnostic_config of these flags' values."""
     return diagnostic_config(c, self.task.value, self.episodes.value, self.ckpt_dir.value)
 
+  def oracle_chain(self, c, task: str) -> dict:
+    """oracle_chains of `task` in its eval env, from these flags' --split and --seed."""
+    from experiments.configs import eval as eval_configs
+    env = eval_configs.make_eval_env(c, task, c.level)
+    return oracle_chains(c, env, task, self.split.value, self.seed.value)
+
   def write_rows(self, c, rows: list, prov: dict, **extra) -> None:
     """The rows as JSON at --json (when given), with provenance, the episodes and the planner's origin."""
     if not self.json.value:

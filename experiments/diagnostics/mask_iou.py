@@ -20,7 +20,6 @@ _FLAGS = cli.OracleDiagnosticFlags('family:reasoning', 'training workdir or rele
 def main(argv):
   del argv
   c = _FLAGS.config(_CONFIG.value)
-  from experiments.configs import eval as eval_configs
   import jax
   import numpy as np
   from cotdiff_jax import models as models_lib
@@ -33,8 +32,7 @@ def main(argv):
   targets = jax.jit(lambda m: vision.patch_change_target(m, patch) > 0.5)
   rows = []
   for task in c.tasks:
-    env = eval_configs.make_eval_env(c, task, c.level)
-    chain = cli.oracle_chains(c, env, task, _FLAGS.split.value, _FLAGS.seed.value)
+    chain = _FLAGS.oracle_chain(c, task)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
     pred, truth = [], []

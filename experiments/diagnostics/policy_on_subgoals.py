@@ -80,10 +80,10 @@ def main(argv):
               f"{row['end_median']:.3f} m (medians), both within {_TOL.value} m {row['both_within_tol']:.1%}, "
               f"n {row['n']}", flush=True)
   if _FLAGS.json.value:
-    cli.write_json(_FLAGS.json.value, {**cli.provenance(), 'split': _FLAGS.split.value, 'eval_seed': _FLAGS.seed.value,
-                                 'episodes_per_task': c.episodes, 'tol': _TOL.value,
-                                 'planner': prov['planner'], 'policies': {n: pv for n, _, _, pv in policies},
-                                 'rows': rows})
+    cli.write_json(_FLAGS.json.value, {**cli.provenance(), 'split': _FLAGS.split.value,
+                                       'eval_seed': _FLAGS.seed.value, 'episodes_per_task': c.episodes,
+                                       'tol': _TOL.value, 'planner': prov['planner'],
+                                       'policies': {n: pv for n, _, _, pv in policies}, 'rows': rows})
     print(f'wrote {_FLAGS.json.value}')
 
 

@@ -21,7 +21,6 @@ def main(argv):
   del argv
   c = _FLAGS.config(_CONFIG.value)
   c.method = 'select_subprompt'
-  from experiments.configs import eval as eval_configs
   import jax
   import numpy as np
   from cotdiff_jax import models as models_lib
@@ -32,24 +31,25 @@ def main(argv):
       models.select_logits(p, x0, xi, pr), t, r, m)[1])
   rows = []
   for task in c.tasks:
-    env = eval_configs.make_eval_env(c, task, c.level)
-    chain = cli.oracle_chains(c, env, task, _FLAGS.split.value, _FLAGS.seed.value)
+    chain = _FLAGS.oracle_chain(c, task)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
-    sums, n = {}, 0
+    sums, counts, n = {}, {}, 0
     for k in range(valid.shape[1]):
       idx = np.flatnonzero(valid[:, k])
       if not idx.size:
         continue
       pick = lambda x: np.asarray(x)[idx]
-      sub = jax.tree.map(pick, models_lib.Prompt(prompt.tokens, prompt.img_ref, prompt.mask,
-                                                 prompt.bank_images, prompt.bank_mask))
-      m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), sub, pick(chain['sub_tokens'][:, k]),
-                pick(chain['sub_img_ref'][:, k]), pick(chain['sub_mask'][:, k]))
+      tokens, img_ref, mask = (pick(chain[f][:, k]) for f in ('sub_tokens', 'sub_img_ref', 'sub_mask'))
+      m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens, img_ref, mask)
+      # Each metric's mean over its own units: steps, word positions, image tokens.
+      units = {'exact': idx.size, 'word_acc': mask.shape[0] * mask.shape[1],
+               'ref_acc': int(np.sum(mask & (tokens == selector.IMG)))}
       for key, v in m.items():
-        sums[key] = sums.get(key, 0.0) + float(v) * idx.size
+        sums[key] = sums.get(key, 0.0) + float(v) * units[key]
+        counts[key] = counts.get(key, 0) + units[key]
       n += idx.size
-    row = dict(task=task, steps=n, **{k: v / max(n, 1) for k, v in sums.items()})
+    row = dict(task=task, steps=n, **{k: v / max(counts[k], 1) for k, v in sums.items()})
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
           f"bank slots {row['ref_acc']:.3f}, steps {n}", flush=True)
