@@ -82,6 +82,7 @@ class EpisodeContext:
   prompt_mask: jax.Array    # bool [B, L']
   scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
   start: jax.Array | None = None   # f32 [B, V, H, W, 3] x_0 in [-1, 1] (unet.start_concat), else None
+  bank: jax.Array | None = None    # [B, Kb, D] pooled V tokens of the object bank (selector_context), else None
 
 
 @struct.dataclass
@@ -150,15 +151,17 @@ class Planner(nn.Module):
     flat = bank_images.reshape((b * kb,) + bank_images.shape[2:])
     return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
 
-  def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False):
+  def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None):
     """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
     a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
-    module too, which a sub-prompt planner's E never reads."""
+    module too, which a sub-prompt planner's E never reads. bank: bank_tokens(bank_images) when the
+    caller has them (an episode's context), else computed here."""
     if self.selector is None:
       raise ValueError('this planner has no step selector (model config selector.depth=0)')
     sg = jax.lax.stop_gradient
     z = z_align if through_align else sg(z_align)
-    return self.selector(z, sg(ptok), pmask, sg(self.bank_tokens(bank_images)), bank_mask)
+    bank = self.bank_tokens(bank_images) if bank is None else bank
+    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -277,6 +280,13 @@ class Models:
     return EpisodeContext(v0=v0, prompt_tokens=ptok, prompt_mask=pmask, scene=self.scene(prompt),
                           start=self.start(x0, prompt))
 
+  def selector_context(self, params, x0, prompt: Prompt) -> EpisodeContext:
+    """episode_context plus the bank's pooled V tokens: what the step selector reads from x_0 and the
+    prompt alone, computed once per episode instead of at every plan step (select_logits)."""
+    ctx = self.episode_context(params, x0, prompt)
+    bank = self._apply(params, prompt.bank_images, method=Planner.bank_tokens)
+    return ctx.replace(bank=bank)
+
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:
     """S's condition; with `context` (episode_context of the same x0 and prompt) x0 and prompt are not
@@ -314,10 +324,13 @@ class Models:
 
   def select_logits(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None,
                     through_align: bool = False) -> dict:
-    """The step selector's {'tokens' [B, Ls, vocab], 'ref' [B, Ls, 1+K]} from S(x_0, x_i, P)."""
+    """The step selector's {'tokens' [B, Ls, vocab], 'ref' [B, Ls, 1+K]} from S(x_0, x_i, P); with
+    `context` (selector_context of the same x0 and prompt) the same, without re-encoding x0, the prompt
+    or the bank."""
     cond = self.condition(params, x0, xi, prompt, context)
+    bank = None if context is None else context.bank
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, method=Planner.select)
+                       prompt.bank_mask, through_align, bank, method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
     """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""

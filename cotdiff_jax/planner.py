@@ -216,6 +216,10 @@ class ClosedLoop:
     return jax.jit(lambda pp, states, x0: self.models.episode_context(pp, x0, episode_prompt(states)))
 
   @functools.cached_property
+  def _prepare_select(self):
+    return jax.jit(lambda pp, states, x0: self.models.selector_context(pp, x0, episode_prompt(states)))
+
+  @functools.cached_property
   def _plan_subprompts(self):
     return jax.jit(jax.vmap(functools.partial(rollout.planned_subprompts, self.env)))
 
@@ -236,9 +240,12 @@ class ClosedLoop:
   def prepare(self, params, states, x0):
     """The episode context of a freshly reset batch (None for methods that have none): V(x_0) and the
     encoded prompt, which every plan step of the episode would otherwise recompute; for
-    susie_subprompt_plan, the sub-prompts decomposed in advance ([B, N, L] each)."""
+    susie_subprompt_plan, the sub-prompts decomposed in advance ([B, N, L] each); for select_subprompt,
+    the step selector's (Models.selector_context: E itself is prompted anew at every step)."""
     if self.method == 'susie_subprompt_plan':
       return self._plan_subprompts(states)
+    if self.method == 'select_subprompt':
+      return self._prepare_select(params['planner'], states, x0)
     if not self.uses_context:
       return None
     return self._prepare(params['planner'], states, x0)
@@ -277,7 +284,7 @@ class ClosedLoop:
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
     if subgoal is None:
       if method in SUBPROMPT_METHODS:
-        sub = (m.select_subprompt(params['planner'], x0, obs, episode_prompt(states))
+        sub = (m.select_subprompt(params['planner'], x0, obs, episode_prompt(states), context)
                if method == 'select_subprompt' else self.step_subprompt(states, context))
         prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:

@@ -152,13 +152,17 @@ class OracleDiagnosticFlags:
     return oracle_chains(c, env, task, self.split.value, self.seed.value)
 
   def write_rows(self, c, rows: list, prov: dict, **extra) -> None:
-    """The rows as JSON at --json (when given), with provenance, the episodes and the planner's origin."""
+    """The rows as JSON at --json (when given), with provenance, the episodes and the planner's origin.
+    Called after every task: a run cut off (a device call's time limit) keeps the tasks it finished,
+    and 'complete' says whether every task of --task has its row."""
     if not self.json.value:
       return
+    complete = len(rows) == len(c.tasks)
     write_json(self.json.value, {**provenance(), 'split': self.split.value, 'seed': self.seed.value,
                                  'episodes_per_task': c.episodes, 'planner': prov['planner'], **extra,
-                                 'rows': rows})
-    print(f'wrote {self.json.value}')
+                                 'complete': complete, 'rows': rows})
+    if complete:
+      print(f'wrote {self.json.value}')
 
 
 def diagnostic_config(c, task: str, episodes: int, ckpt_dir):

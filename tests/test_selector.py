@@ -124,6 +124,13 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
                  & (np.asarray(ref) == np.where(batch['sub_tokens'] == prompts.IMG, batch['sub_img_ref'], -1)),
                  axis=-1)
   assert right.mean() > 0.5, right
+  # The closed loop's fast path, x_0, the prompt and the bank encoded once per episode, gives the same.
+  pr = Prompt.from_batch(batch)
+  ctx = models.selector_context(st.params, batch['x0'], pr)
+  want = models.select_logits(st.params, batch['x0'], batch['xi'], pr)
+  got = models.select_logits(st.params, batch['x0'], batch['xi'], pr, ctx)
+  for k in ('tokens', 'ref'):
+    np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-5, atol=1e-5)
 
 
 def test_select_subprompt_refuses_a_planner_without_a_selector():
@@ -132,5 +139,8 @@ def test_select_subprompt_refuses_a_planner_without_a_selector():
   c = eval_configs.get_config('tiny')
   c.method = 'select_subprompt'
   c.workdir = '/nonexistent'
-  with pytest.raises(ValueError, match='step selector'):
+  with pytest.raises(ValueError, match="no planner checkpoint or release in workdir '/nonexistent'"):
+    evallib.load_everything(c, ('planner', 'policy'))
+  c.workdir = 'releases/cpu_tiny'   # a CoTDiffusion planner: trained, but without a step selector
+  with pytest.raises(ValueError, match='releases/cpu_tiny/diffusion has none'):
     evallib.load_everything(c, ('planner', 'policy'))

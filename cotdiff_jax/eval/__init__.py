@@ -168,9 +168,14 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
   model_cfg = models_lib.with_reference_kernels(model_cfg)
   models = models_lib.make_models(model_cfg)
   if c.get('method') == 'select_subprompt' and 'planner' in trees and not models.has_selector():
+    where = loaded['planner'][0]
+    if not where:
+      # The usual slip: the stage's own folder (runs/x_release/select) given where its parent belongs.
+      raise ValueError(f"--method select_subprompt: no planner checkpoint or release in workdir "
+                       f"{c.workdir!r} (looked for select/ckpt, select/manifest.json, diffusion/ckpt and "
+                       "diffusion/manifest.json); pass the folder that holds select/, or set ckpt.planner")
     raise ValueError(f"--method select_subprompt needs a planner with a step selector (train_all --stages "
-                     f"select); {loaded['planner'][0] or 'the fresh planner'} has none (model config "
-                     'selector.depth=0)')
+                     f"select); {where} has none (model config selector.depth=0)")
   params, prov = {}, {}
   for which, (d, p, meta) in loaded.items():
     if which not in trees:

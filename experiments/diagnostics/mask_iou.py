@@ -45,7 +45,7 @@ def main(argv):
     print(f"[mask_iou] {task}: IoU {row['iou']:.3f}, recall {row['recall']:.3f}, precision "
           f"{row['precision']:.3f}, patches marked {row['pred_fraction']:.3f} (true {row['true_fraction']:.3f}), "
           f"steps {row['n']}", flush=True)
-  _FLAGS.write_rows(c, rows, prov)
+    _FLAGS.write_rows(c, rows, prov)
 
 
 if __name__ == '__main__':

@@ -53,7 +53,7 @@ def main(argv):
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
           f"bank slots {row['ref_acc']:.3f}, steps {n}", flush=True)
-  _FLAGS.write_rows(c, rows, prov)
+    _FLAGS.write_rows(c, rows, prov)
 
 
 if __name__ == '__main__':
