@@ -34,7 +34,7 @@ def main(argv):
     chain = _FLAGS.oracle_chain(c, task)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
-    sums, counts, n = {}, {}, 0
+    sums, counts, n, by_step, n_by_step = {}, {}, 0, [], []
     for k in range(valid.shape[1]):
       idx = np.flatnonzero(valid[:, k])
       if not idx.size:
@@ -49,10 +49,14 @@ def main(argv):
         sums[key] = sums.get(key, 0.0) + float(v) * units[key]
         counts[key] = counts.get(key, 0) + units[key]
       n += idx.size
-    row = dict(task=task, steps=n, **{k: v / max(counts[k], 1) for k, v in sums.items()})
+      by_step.append(float(m['exact']))
+      n_by_step.append(int(idx.size))
+    # Per env step: a step-0 choice needs only the prompt and x_0; later ones need what is done already.
+    row = dict(task=task, steps=n, exact_by_step=by_step, steps_by_step=n_by_step, **{k: v / max(counts[k], 1) for k, v in sums.items()})
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
-          f"bank slots {row['ref_acc']:.3f}, steps {n}", flush=True)
+          f"bank slots {row['ref_acc']:.3f}, steps {n}; whole by env step "
+          f"{' '.join(f'{x:.2f}' for x in by_step)}", flush=True)
     _FLAGS.write_rows(c, rows, prov)
 
 
