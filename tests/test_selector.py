@@ -47,6 +47,13 @@ def test_decoding_gives_the_subprompt_back_and_the_loss_scores_it():
   params = masked.init(jax.random.key(1), z, p, jnp.ones((b, 3), bool), bank, bank_mask)
   out = masked.apply(params, z, p, jnp.ones((b, 3), bool), bank, bank_mask)
   assert np.all(np.asarray(out['ref'])[..., [2, 4]] == selector.NEG)
+  # Scored up to the oracle's tie-break: the object may be any that `allowed` marks, the rest must match.
+  target = tuple(jnp.asarray(x) for x in (tokens, ref, mask))
+  np.testing.assert_array_equal(np.asarray(selector.first_image_slot(*target)), [3])
+  allowed = jnp.zeros((1, 5), bool).at[0, jnp.array([2, 3])].set(True)
+  for obj, base, ok in ((3, 1, True), (2, 1, True), (4, 1, False), (2, 4, False)):
+    pred = tuple(jnp.asarray(x)[None] for x in _subprompt(obj, base))
+    assert bool(selector.right_up_to_order(pred, target, allowed)[0]) == ok, (obj, base)
   from envs.tabletop import config as envcfg
   biggest = max(1 + s['pickable'] + s['fixture'] for s in envcfg.FAMILY_SLOTS.values())
   assert biggest <= selector.MAX_SLOTS, 'every family bank fits the slot embedding'

@@ -98,3 +98,31 @@ def selector_loss(logits: dict, tokens, img_ref, mask, ref_weight: float = 1.0):
   metrics = {'word_acc': word_ok.mean(), 'ref_acc': jnp.sum(ref_ok & is_ref) / n_ref,
              'exact': jnp.mean(jnp.all(word_ok & ref_ok, axis=-1))}
   return loss, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
+
+
+def first_image_slot(tokens, img_ref, mask):
+  """i32 [...]: the bank slot of each sub-prompt's first image token (the object it moves in every
+  template of the benchmark), -1 where it has none. tokens / img_ref / mask [..., Ls]."""
+  is_ref = mask & (tokens == IMG)
+  first = jnp.argmax(is_ref, -1)
+  slot = jnp.take_along_axis(img_ref, first[..., None], -1)[..., 0]
+  return jnp.where(is_ref.any(-1), slot, -1).astype(jnp.int32)
+
+
+def right_up_to_order(pred, target, allowed):
+  """bool [B]: the predicted sub-prompt is the target's but for its first image token (the object to
+  move), which may be any bank slot `allowed` marks (bool [B, Kb]). pred / target: (tokens, img_ref,
+  mask) [B, Ls] each, as decode_subprompt gives. With `allowed` the objects the oracle's episode moves
+  from this step on, this is the accuracy a target indifferent to the oracle's tie-break would score
+  (an upper bound where the order matters, as in pick_in_order_then_restore)."""
+  p_tok, p_ref, _ = pred
+  tokens, img_ref, mask = target
+  want = jnp.where(mask, tokens, PAD)
+  is_ref = mask & (tokens == IMG)
+  first = jnp.arange(tokens.shape[-1])[None] == jnp.argmax(is_ref, -1)[:, None]
+  rest_ok = jnp.where(is_ref & ~first, p_ref == img_ref, True)
+  slot = first_image_slot(tokens, img_ref, mask)
+  p_slot = jnp.where(slot >= 0, jnp.take_along_axis(p_ref, jnp.argmax(is_ref, -1)[:, None], -1)[:, 0], -1)
+  first_ok = jnp.where(slot >= 0, jnp.take_along_axis(allowed, jnp.clip(p_slot, 0)[:, None], -1)[:, 0]
+                       & (p_slot >= 0), True)
+  return jnp.all(p_tok == want, -1) & jnp.all(rest_ok, -1) & first_ok

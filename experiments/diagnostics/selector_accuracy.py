@@ -1,7 +1,9 @@
 """Does the step selector name the oracle's next step? Its sub-prompt (from S(x_0, x_k, P) at every
 keyframe k of oracle episodes) against the one the oracle's plan gives there: one row per task with the
 share of whole sub-prompts right (what E is shown), of words right and of bank slots right at image
-tokens, over the steps the oracle made. Closed-loop frames drift from oracle keyframes; this is the
+tokens, over the steps the oracle made, each also by env step; and exact_any_order, whole sub-prompts
+right when the object to move may be any the oracle's episode moves from that step on (its tie-break
+between equally valid objects not counted; an upper bound where the order matters). Closed-loop frames drift from oracle keyframes; this is the
 selector's accuracy where its inputs are the benchmark's own.
 
   python -m experiments.diagnostics.selector_accuracy --ckpt_dir runs/rsn_select_release \
@@ -29,12 +31,21 @@ def main(argv):
   pp = params['planner']
   score = jax.jit(lambda p, x0, xi, pr, t, r, m: selector.selector_loss(
       models.select_logits(p, x0, xi, pr), t, r, m)[1])
+  any_order = jax.jit(lambda p, x0, xi, pr, t, r, m, allowed: selector.right_up_to_order(
+      models.select_subprompt(p, x0, xi, pr), (t, r, m), allowed).mean())
   rows = []
   for task in c.tasks:
     chain = _FLAGS.oracle_chain(c, task)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
-    sums, counts, n, by_step, n_by_step = {}, {}, 0, [], []
+    sums, counts, n, by_step, n_by_step, loose_by_step = {}, {}, 0, [], [], []
+    # The objects each episode's oracle moves from step k on ([B, steps, Kb]): where several are equally
+    # valid next moves (same_texture, same_shape, rearrange) its tie-break picks one of them.
+    moved = np.asarray(selector.first_image_slot(chain['sub_tokens'], chain['sub_img_ref'], chain['sub_mask']))
+    moved = np.where(valid, moved, -1)
+    kb = np.asarray(chain['bank_mask']).shape[-1]
+    named = (moved[..., None] == np.arange(kb)) & (moved[..., None] >= 0)
+    later = np.flip(np.cumsum(np.flip(named, 1), 1), 1) > 0
     for k in range(valid.shape[1]):
       idx = np.flatnonzero(valid[:, k])
       if not idx.size:
@@ -48,15 +59,22 @@ def main(argv):
       for key, v in m.items():
         sums[key] = sums.get(key, 0.0) + float(v) * units[key]
         counts[key] = counts.get(key, 0) + units[key]
+      loose = float(any_order(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens,
+                              img_ref, mask, later[idx, k]))
+      sums['exact_any_order'] = sums.get('exact_any_order', 0.0) + loose * idx.size
+      counts['exact_any_order'] = counts.get('exact_any_order', 0) + idx.size
+      loose_by_step.append(loose)
       n += idx.size
       by_step.append(float(m['exact']))
       n_by_step.append(int(idx.size))
     # Per env step: a step-0 choice needs only the prompt and x_0; later ones need what is done already.
-    row = dict(task=task, steps=n, exact_by_step=by_step, steps_by_step=n_by_step, **{k: v / max(counts[k], 1) for k, v in sums.items()})
+    row = dict(task=task, steps=n, exact_by_step=by_step, steps_by_step=n_by_step,
+               exact_any_order_by_step=loose_by_step, **{k: v / max(counts[k], 1) for k, v in sums.items()})
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
           f"bank slots {row['ref_acc']:.3f}, steps {n}; whole by env step "
-          f"{' '.join(f'{x:.2f}' for x in by_step)}", flush=True)
+          f"{' '.join(f'{x:.2f}' for x in by_step)}; any later object allowed {row['exact_any_order']:.3f} "
+          f"({' '.join(f'{x:.2f}' for x in loose_by_step)})", flush=True)
     _FLAGS.write_rows(c, rows, prov)
 
 
