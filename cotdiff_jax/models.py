@@ -413,6 +413,9 @@ ABSENT_MEANS = {
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
+# Sections added to the model config whole: a config saved before one existed gets it, with what each of
+# its keys' absence means (the others are filled only inside the sections a config already has).
+ABSENT_SECTIONS = ('selector',)
 
 
 def with_reference_kernels(cfg):
@@ -438,7 +441,7 @@ def fill_absent(model: dict) -> dict:
   out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in model.items()}
   for dotted, value in ABSENT_MEANS.items():
     part, key = dotted.split('.')
-    if part == 'selector' and part not in out:   # a section added whole (session 48)
+    if part in ABSENT_SECTIONS and part not in out:
       out[part] = {}
     if isinstance(out.get(part), dict) and key not in out[part]:
       out[part][key] = value

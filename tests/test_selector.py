@@ -151,3 +151,12 @@ def test_select_subprompt_refuses_a_planner_without_a_selector():
   c.workdir = 'releases/cpu_tiny'   # a CoTDiffusion planner: trained, but without a step selector
   with pytest.raises(ValueError, match='releases/cpu_tiny/diffusion has none'):
     evallib.load_everything(c, ('planner', 'policy'))
+
+
+def test_a_config_saved_before_the_selector_reads_as_one_without_it():
+  old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
+  filled = models_lib.fill_absent(old)
+  assert filled['selector'] == {'depth': 0, 'length': 8}
+  assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
+  assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
+  assert models_lib.model_option(old, 'selector.depth') == 0
