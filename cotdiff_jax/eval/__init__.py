@@ -57,19 +57,23 @@ def push_travel_for(setting: float, models, method: str) -> float:
   return AUTO_PUSH_TRAVEL[models.push_target('abstract' if method == 'abstract' else 'policy')]
 
 
+def _stage_candidates(c, which: str) -> list:
+  """The workdir's stage folders that 'auto' tries for `which`, in order."""
+  stage = {'planner': 'diffusion', 'policy': 'policy', 'abstract': 'abstract'}[which]
+  # The SuSIE rows use their own trained planner (experiments.train_all stage susie / susie_subprompt)
+  # when there is one, else the CoTDiffusion planner with z_align dropped (said in the provenance).
+  from cotdiff_jax import planner as planner_lib
+  own = planner_lib.PLANNER_STAGE.get(c.method) if which == 'planner' else None
+  return ([own] if own else []) + [stage]
+
+
 def _ckpt_dir(c, which: str) -> str:
   """A stage checkpoint dir or a release dir (experiments.export); 'auto' looks in the workdir for
   <stage>/ckpt (a training run) and then <stage>/manifest.json (a folder of releases, e.g. releases/gpu)."""
   v = c.ckpt[which]
   if v != 'auto':
     return v
-  stage = {'planner': 'diffusion', 'policy': 'policy', 'abstract': 'abstract'}[which]
-  # The SuSIE rows use their own trained planner (experiments.train_all stage susie / susie_subprompt)
-  # when there is one, else the CoTDiffusion planner with z_align dropped (said in the provenance).
-  from cotdiff_jax import planner as planner_lib
-  own = planner_lib.PLANNER_STAGE.get(c.method) if which == 'planner' else None
-  candidates = ([own] if own else []) + [stage]
-  for name in candidates:
+  for name in _stage_candidates(c, which):
     d = os.path.join(c.workdir, name, 'ckpt')
     if os.path.isdir(d):
       return d
@@ -171,9 +175,10 @@ def load_everything(c, trees=('planner', 'policy', 'abstract')):
     where = loaded['planner'][0]
     if not where:
       # The usual slip: the stage's own folder (runs/x_release/select) given where its parent belongs.
+      looked = ', '.join(f'{s}/ckpt, {s}/manifest.json' for s in _stage_candidates(c, 'planner'))
       raise ValueError(f"--method select_subprompt: no planner checkpoint or release in workdir "
-                       f"{c.workdir!r} (looked for select/ckpt, select/manifest.json, diffusion/ckpt and "
-                       "diffusion/manifest.json); pass the folder that holds select/, or set ckpt.planner")
+                       f"{c.workdir!r} (looked for {looked}); pass the folder that holds select/, or set "
+                       "ckpt.planner")
     raise ValueError(f"--method select_subprompt needs a planner with a step selector (train_all --stages "
                      f"select); {where} has none (model config selector.depth=0)")
   params, prov = {}, {}

@@ -117,12 +117,11 @@ def right_up_to_order(pred, target, allowed):
   (an upper bound where the order matters, as in pick_in_order_then_restore)."""
   p_tok, p_ref, _ = pred
   tokens, img_ref, mask = target
-  want = jnp.where(mask, tokens, PAD)
   is_ref = mask & (tokens == IMG)
-  first = jnp.arange(tokens.shape[-1])[None] == jnp.argmax(is_ref, -1)[:, None]
+  pos = jnp.argmax(is_ref, -1)[:, None]                         # the first image token
+  first = jnp.arange(tokens.shape[-1])[None] == pos
   rest_ok = jnp.where(is_ref & ~first, p_ref == img_ref, True)
-  slot = first_image_slot(tokens, img_ref, mask)
-  p_slot = jnp.where(slot >= 0, jnp.take_along_axis(p_ref, jnp.argmax(is_ref, -1)[:, None], -1)[:, 0], -1)
-  first_ok = jnp.where(slot >= 0, jnp.take_along_axis(allowed, jnp.clip(p_slot, 0)[:, None], -1)[:, 0]
-                       & (p_slot >= 0), True)
-  return jnp.all(p_tok == want, -1) & jnp.all(rest_ok, -1) & first_ok
+  p_slot = jnp.take_along_axis(p_ref, pos, -1)[:, 0]
+  first_ok = jnp.take_along_axis(allowed, jnp.clip(p_slot, 0)[:, None], -1)[:, 0] & (p_slot >= 0)
+  first_ok = jnp.where(first_image_slot(tokens, img_ref, mask) >= 0, first_ok, True)
+  return jnp.all(p_tok == jnp.where(mask, tokens, PAD), -1) & jnp.all(rest_ok, -1) & first_ok

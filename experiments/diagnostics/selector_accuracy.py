@@ -29,10 +29,11 @@ def main(argv):
   from cotdiff_jax.nn import selector
   models, params, prov = cli.load_trained(c, ('planner',))
   pp = params['planner']
-  score = jax.jit(lambda p, x0, xi, pr, t, r, m: selector.selector_loss(
-      models.select_logits(p, x0, xi, pr), t, r, m)[1])
-  any_order = jax.jit(lambda p, x0, xi, pr, t, r, m, allowed: selector.right_up_to_order(
-      models.select_subprompt(p, x0, xi, pr), (t, r, m), allowed).mean())
+  @jax.jit
+  def score(p, x0, xi, pr, t, r, m, allowed):
+    logits = models.select_logits(p, x0, xi, pr)   # one selector pass for both scores
+    loose = selector.right_up_to_order(selector.decode_subprompt(logits), (t, r, m), allowed)
+    return {**selector.selector_loss(logits, t, r, m)[1], 'exact_any_order': loose.mean()}
   rows = []
   for task in c.tasks:
     chain = _FLAGS.oracle_chain(c, task)
@@ -52,18 +53,15 @@ def main(argv):
         continue
       pick = lambda x: np.asarray(x)[idx]
       tokens, img_ref, mask = (pick(chain[f][:, k]) for f in ('sub_tokens', 'sub_img_ref', 'sub_mask'))
-      m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens, img_ref, mask)
+      m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens, img_ref, mask,
+                later[idx, k])
       # Each metric's mean over its own units: steps, word positions, image tokens.
-      units = {'exact': idx.size, 'word_acc': mask.shape[0] * mask.shape[1],
+      units = {'exact': idx.size, 'exact_any_order': idx.size, 'word_acc': mask.shape[0] * mask.shape[1],
                'ref_acc': int(np.sum(mask & (tokens == selector.IMG)))}
       for key, v in m.items():
         sums[key] = sums.get(key, 0.0) + float(v) * units[key]
         counts[key] = counts.get(key, 0) + units[key]
-      loose = float(any_order(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens,
-                              img_ref, mask, later[idx, k]))
-      sums['exact_any_order'] = sums.get('exact_any_order', 0.0) + loose * idx.size
-      counts['exact_any_order'] = counts.get('exact_any_order', 0) + idx.size
-      loose_by_step.append(loose)
+      loose_by_step.append(float(m['exact_any_order']))
       n += idx.size
       by_step.append(float(m['exact']))
       n_by_step.append(int(idx.size))
