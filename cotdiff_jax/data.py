@@ -12,6 +12,9 @@ A transition batch is what every training stage consumes:
   bank_images u8 [B, S, V, H, W, 3], bank_mask bool [B, S]   (S = the largest bank over the tasks mixed)
   sub_tokens / sub_img_ref / sub_mask [B, Ls]    privileged sub-prompt of step i
   action      f32 [B, 6]            oracle primitive i
+  sub_allowed bool [B, S]           bank slots the sub-prompt's object to move may be: its own, and in
+                                    an order-free task the objects of later steps worded the same
+                                    (selector.allowed_first_objects; the step selector's set target)
   push        bool [B]              the episode's task pushes (its action is a spatula push)
   yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
   ximag       u8  [B, V, H, W, 3]   the planner's teacher-forced subgoal of step i; only where every
@@ -26,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cotdiff_jax.nn import selector
 from envs.tabletop import assets
 
 CHAIN_FIELDS = ('frames', 'change_mask', 'action_valid', 'actions', 'moved', 'prompt_tokens',
@@ -69,13 +73,12 @@ def pad_steps(chains: dict, n: int) -> dict:
   return out
 
 
-def concat_chains(parts: list[dict], push=None) -> dict:
+def concat_chains(parts: list[dict], push=None, order_free=None) -> dict:
   """Mix chains of several tasks: pad banks, step axes and the moved-object slots (families have
-  different slot counts), then concatenate the episodes. push: one bool per part, whether its task's
-  primitive is a push (the chains' 'push' [E]); None = no part pushes."""
-  push = [False] * len(parts) if push is None else list(push)
-  if len(push) != len(parts):
-    raise ValueError(f'push has {len(push)} flags for {len(parts)} parts')
+  different slot counts), then concatenate the episodes. push / order_free: one bool per part, whether
+  its task's primitive is a push / its task's order is free (the task attributes; the chains' 'push' and
+  'order_free' [E]); None = no part's."""
+  flags = {name: _part_flags(f, len(parts), name) for name, f in (('push', push), ('order_free', order_free))}
   imagined = [IMAGINED_FIELD in p for p in parts]
   if any(imagined) and not all(imagined):
     raise ValueError(f'{sum(imagined)} of {len(parts)} chains hold {IMAGINED_FIELD}; mix all or none')
@@ -92,8 +95,16 @@ def concat_chains(parts: list[dict], push=None) -> dict:
       for p in parts]
   out = {k: xp.concatenate([p[k] for p in parts], 0) for k in fields if k != 'shape'}
   out['step_symmetry'] = xp.concatenate(sym, 0)
-  out['push'] = xp.concatenate([xp.full((p['actions'].shape[0],), bool(f)) for p, f in zip(parts, push)], 0)
+  for name, f in flags.items():
+    out[name] = xp.concatenate([xp.full((p['actions'].shape[0],), v) for p, v in zip(parts, f)], 0)
   return out
+
+
+def _part_flags(flags, n: int, name: str) -> list[bool]:
+  flags = [False] * n if flags is None else [bool(f) for f in flags]
+  if len(flags) != n:
+    raise ValueError(f'{name} has {len(flags)} flags for {n} parts')
+  return flags
 
 
 def moved_symmetry(chains: dict):
@@ -117,6 +128,10 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
   frames = chains['frames']
   sym = chains['step_symmetry'] if 'step_symmetry' in chains else moved_symmetry(chains)
   extra = {'ximag': chains[IMAGINED_FIELD][e, i]} if IMAGINED_FIELD in chains else {}
+  flag = lambda k: chains[k][e] if k in chains else jnp.zeros(e.shape, bool)
+  allowed = selector.allowed_first_objects(
+      chains['sub_tokens'][e], chains['sub_img_ref'][e], chains['sub_mask'][e], valid[e], i,
+      flag('order_free'), chains['bank_mask'].shape[1])
   return {**extra,
       'x0': frames[e, 0], 'xi': frames[e, i], 'xnext': frames[e, i + 1],
       'change_mask': chains['change_mask'][e, i], 'step': i.astype(jnp.int32),
@@ -124,9 +139,8 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
       'prompt_mask': chains['prompt_mask'][e],
       'bank_images': chains['bank_images'][e], 'bank_mask': chains['bank_mask'][e],
       'sub_tokens': chains['sub_tokens'][e, i], 'sub_img_ref': chains['sub_img_ref'][e, i],
-      'sub_mask': chains['sub_mask'][e, i],
-      'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i],
-      'push': chains['push'][e] if 'push' in chains else jnp.zeros(e.shape, bool),
+      'sub_mask': chains['sub_mask'][e, i], 'sub_allowed': allowed,
+      'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i], 'push': flag('push'),
   }
 
 

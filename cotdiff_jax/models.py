@@ -151,17 +151,20 @@ class Planner(nn.Module):
     flat = bank_images.reshape((b * kb,) + bank_images.shape[2:])
     return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
 
-  def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None):
+  def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None,
+             frames=None):
     """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
     a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
     module too, which a sub-prompt planner's E never reads. bank: bank_tokens(bank_images) when the
-    caller has them (an episode's context), else computed here."""
+    caller has them (an episode's context), else computed here. frames: (V(x_0), V(x_i)) where the
+    model config's selector.frame_tokens is on."""
     if self.selector is None:
       raise ValueError('this planner has no step selector (model config selector.depth=0)')
     sg = jax.lax.stop_gradient
     z = z_align if through_align else sg(z_align)
     bank = self.bank_tokens(bank_images) if bank is None else bank
-    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask)
+    frames = None if frames is None else tuple(sg(f) for f in frames)
+    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -189,7 +192,9 @@ class Planner(nn.Module):
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
     scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
     if self.selector is not None:
-      self.select(za, ptok, pmask, bank_images, bank_mask)
+      frames = ((self.vision(x0), self.vision(xi)) if model_option(self.cfg, 'selector.frame_tokens')
+                else None)
+      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -329,8 +334,12 @@ class Models:
     or the bank."""
     cond = self.condition(params, x0, xi, prompt, context)
     bank = None if context is None else context.bank
+    frames = None
+    if model_option(self.cfg, 'selector.frame_tokens'):
+      v0 = (self._apply(params, x0, method=Planner.vision_tokens) if context is None else context.v0)
+      frames = (v0, self._apply(params, xi, method=Planner.vision_tokens))
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, bank, method=Planner.select)
+                       prompt.bank_mask, through_align, bank, frames, method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
     """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""
@@ -411,7 +420,7 @@ ABSENT_MEANS = {
     'unet.start_concat': False, 'unet.start_concat_words': [],
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
-    'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8,
+    'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8, 'selector.frame_tokens': False,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 # Sections added to the model config whole: a config saved before one existed gets it, with what each of
 # its keys' absence means (the others are filled only inside the sections a config already has).

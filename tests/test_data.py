@@ -56,6 +56,29 @@ def test_push_flags_follow_each_part_into_the_batch():
   assert 0 < pushed.sum() < 64
 
 
+def test_order_free_parts_allow_every_later_object_worded_the_same():
+  """A batch's sub_allowed: in episodes of an order-free part the objects of the step and of every later
+  step worded the same; elsewhere the step's own. Step k of these chains puts object k + 1 into slot 4."""
+  import jax
+  from envs.tabletop import prompts
+  def with_subprompts(c):
+    n = c['actions'].shape[1]
+    subs = [prompts.build('put {obj} into {base} .', 8, images=dict(obj=k + 1, base=4)) for k in range(n)]
+    e = c['actions'].shape[0]
+    return dict(c, **{f: np.broadcast_to(np.stack([np.asarray(s[j]) for s in subs]), (e, n, 8))
+                      for j, f in enumerate(('sub_tokens', 'sub_img_ref', 'sub_mask'))})
+  a, b = with_subprompts(_chain(2, 3, 4, 5, seed=1)), with_subprompts(_chain(3, 3, 4, 5, seed=2))
+  out = datalib.concat_chains([a, b], order_free=[False, True])
+  np.testing.assert_array_equal(out['order_free'], [False, False, True, True, True])
+  batch = jax.device_get(datalib.sample_transitions(datalib.to_device(out), jax.random.PRNGKey(1), 64))
+  from_b = (batch['action'][:, None] == b['actions'].reshape(-1, 6)[None]).all(-1).any(-1)
+  assert 0 < from_b.sum() < 64
+  for allowed, step, free in zip(batch['sub_allowed'], batch['step'], from_b):
+    slot = np.arange(5)
+    want = (slot >= step + 1) & (slot <= 3) if free else slot == step + 1
+    np.testing.assert_array_equal(allowed, want)
+
+
 def test_concat_chains_refuses_nothing_it_cannot_pad():
   a = _chain(1, 3, 4, 5)
   with pytest.raises(ValueError):

@@ -3,6 +3,7 @@ weights and trains it alone, and evaluation's refusal of a planner without one (
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from cotdiff_jax import models as models_lib
@@ -59,6 +60,63 @@ def test_decoding_gives_the_subprompt_back_and_the_loss_scores_it():
   assert biggest <= selector.MAX_SLOTS, 'every family bank fits the slot embedding'
 
 
+def _episode_subprompts(length=8):
+  """One episode's sub-prompts [1, 4, Ls]: put 1 into 4, put 2 into 4, rotate 3, then an invalid step
+  worded like the first two (padding)."""
+  rot = prompts.build('rotate {obj} by {word:angle} degrees .', length, images=dict(obj=3),
+                      words=dict(angle=prompts.word_ids(['90'])[0]))
+  steps = [_subprompt(1, 4, length), _subprompt(2, 4, length), tuple(np.asarray(x) for x in rot),
+           _subprompt(3, 4, length)]
+  return tuple(jnp.asarray(np.stack([s[k] for s in steps])[None]) for k in range(3)), jnp.array(
+      [[True, True, True, False]])
+
+
+def test_allowed_first_objects_are_later_steps_worded_the_same_in_order_free_tasks_only():
+  (tokens, img_ref, mask), valid = _episode_subprompts()
+  def allowed(step, free):
+    out = selector.allowed_first_objects(tokens, img_ref, mask, valid, jnp.array([step]),
+                                         jnp.array([free]), 6)
+    return np.flatnonzero(np.asarray(out[0])).tolist()
+  # Step 0: the object of step 1 is as good (same words, same base); not the rotated one (other words),
+  # not the invalid step's.
+  assert allowed(0, True) == [1, 2] and allowed(1, True) == [2] and allowed(2, True) == [3]
+  assert [allowed(k, False) for k in range(3)] == [[1], [2], [3]]
+  # A step without an image token allows nothing.
+  t = jnp.where(tokens == selector.IMG, 5, tokens)
+  assert not np.asarray(selector.allowed_first_objects(t, img_ref, mask, valid, jnp.array([0]),
+                                                      jnp.array([True]), 6)).any()
+  from envs.tabletop.tasks import registry
+  free = {t: registry.get_task(t, 'L1').order_free for t in registry.task_names()}
+  assert sorted(t for t, f in free.items() if f) == ['rearrange', 'same_shape', 'same_texture']
+  assert registry.get_task('same_texture', 'L3-combo').order_free
+
+
+def test_the_set_target_is_the_oracle_s_cross_entropy_when_one_object_is_allowed():
+  (tokens, img_ref, mask), _ = _episode_subprompts()
+  tokens, img_ref, mask = tokens[:, 0], img_ref[:, 0], mask[:, 0]          # put 1 into 4
+  slots = 6
+  ref = jax.random.normal(jax.random.key(3), (1, tokens.shape[1], slots))
+  logits = {'tokens': 30.0 * jax.nn.one_hot(tokens, 40), 'ref': ref}
+  one_hot = jax.nn.one_hot(jnp.array([1]), slots) > 0
+  plain, m = selector.selector_loss(logits, tokens, img_ref, mask)
+  same, m1 = selector.selector_loss(logits, tokens, img_ref, mask, allowed=one_hot)
+  np.testing.assert_allclose(float(same), float(plain), rtol=1e-6)
+  assert float(m1['exact_set']) == float(m['exact'])
+  # Objects 1 and 2 allowed: the first image token's term is -log(p1 + p2); the base's stays plain.
+  both = one_hot.at[0, 2].set(True)
+  got, _ = selector.selector_loss(logits, tokens, img_ref, mask, allowed=both)
+  is_ref = np.flatnonzero(np.asarray(mask[0] & (tokens[0] == selector.IMG)))
+  p = np.asarray(jax.nn.softmax(ref[0], -1), np.float64)
+  word = float(jnp.mean(optax.softmax_cross_entropy_with_integer_labels(logits['tokens'], jnp.where(mask, tokens, selector.PAD))))
+  want = word + (-np.log(p[is_ref[0], 1] + p[is_ref[0], 2]) - np.log(p[is_ref[1], 4])) / 2
+  np.testing.assert_allclose(float(got), want, rtol=1e-5)
+  # A head sure of object 2 (the later step's) is right under the set, wrong against the oracle.
+  _, sub2_ref, _ = (x[None] for x in _subprompt(2, 4))
+  sure = _logits_for(tokens, sub2_ref, 40, slots)
+  loss2, m2 = selector.selector_loss(sure, tokens, img_ref, mask, allowed=both)
+  assert float(loss2) < 1e-3 and float(m2['exact_set']) == 1.0 and float(m2['exact']) == 0.0
+
+
 def _fixed_batch(c, model_cfg, slots=4):
   """A synthetic transition batch whose sub-prompt names the bank slots that the bank's images mark: the
   object to move is the white image, its base the grey one, the other slots dark noise; which slots
@@ -93,6 +151,9 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype='float32')
 
   _, c = T.pipeline_stage(tiny(tmp_path / 'b'), 'select')
+  # The head also reads V's tokens of x_0 and x_i: the selector_context check below covers that path
+  # too (StepSelector without them: test_frame_tokens_are_read_and_add_one_parameter).
+  c.model.selector.frame_tokens = True
   with pytest.raises(ValueError, match='init_from'):
     T.validate(c, 'select')
   c.init_from = str(tmp_path / 'rel')
@@ -140,6 +201,23 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
     np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-5, atol=1e-5)
 
 
+def test_frame_tokens_are_read_and_add_one_parameter():
+  sel = selector.StepSelector(8, 40, 1, 2)
+  b, d = 2, 16
+  k = jax.random.split(jax.random.key(0), 4)
+  z, p, bank = (jax.random.normal(k[0], (b, 4, d)), jax.random.normal(k[1], (b, 3, d)),
+                jax.random.normal(k[2], (b, 5, d)))
+  args = (z, p, jnp.ones((b, 3), bool), bank, jnp.ones((b, 5), bool))
+  frames = tuple(jax.random.normal(kk, (b, 6, d)) for kk in jax.random.split(k[3]))
+  plain = sel.init(jax.random.key(1), *args)
+  with_frames = sel.init(jax.random.key(1), *args, frames)
+  assert set(with_frames['params']) - set(plain['params']) == {'frame_segment'}
+  base = sel.apply(with_frames, *args, frames)
+  moved = sel.apply(with_frames, *args, (frames[0], frames[1].at[:, 0].add(1.0)))
+  assert not np.allclose(np.asarray(base['ref']), np.asarray(moved['ref']))
+  assert base['ref'].shape == (b, 8, 5) and base['tokens'].shape == (b, 8, 40)
+
+
 def test_select_subprompt_refuses_a_planner_without_a_selector():
   from cotdiff_jax import eval as evallib
   from experiments.configs import eval as eval_configs
@@ -156,7 +234,7 @@ def test_select_subprompt_refuses_a_planner_without_a_selector():
 def test_a_config_saved_before_the_selector_reads_as_one_without_it():
   old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
   filled = models_lib.fill_absent(old)
-  assert filled['selector'] == {'depth': 0, 'length': 8}
+  assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False}
   assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
   assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
   assert models_lib.model_option(old, 'selector.depth') == 0

@@ -9,7 +9,10 @@ E (trained on sub-prompts) then draws the subgoal the predicted sub-prompt names
 
 Inputs (D width; Na = S's tokens, L' = encoded prompt tokens, Kb = 1+K bank slots, Ls = sub-prompt length):
   z_align [B, Na, D], prompt [B, L', D] with mask [B, L'], bank [B, Kb, D] (one pooled V token per bank
-  image) with bank_mask [B, Kb].
+  image) with bank_mask [B, Kb]; optionally frames = (V(x_0), V(x_i)) [B, Na, D] each (model config
+  selector.frame_tokens), the patch tokens of the start and the current frame, so that the head can see
+  where each bank object stands now against where it started (S's tokens are trained for what moves
+  next, not for what is done).
 Output: {'tokens': f32 [B, Ls, vocab] word logits (PAD where the sub-prompt has ended),
          'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>)}.
 A pointer, not a class per slot index: a slot index means a different object in every episode, the
@@ -41,7 +44,7 @@ class StepSelector(nn.Module):
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask):
+  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None):
     b, na, d = z_align.shape
     chex.assert_shape(prompt, (b, None, d))
     chex.assert_shape(bank, (b, None, d))
@@ -57,8 +60,16 @@ class StepSelector(nn.Module):
     x = jnp.concatenate([q, (z_align + seg[1]).astype(dt), (prompt + seg[2]).astype(dt),
                          (bank + seg[3] + slot).astype(dt)], 1)
     mask = jnp.concatenate([jnp.ones((b, self.length + na), bool), prompt_mask, bank_mask], 1)
+    if frames is not None:
+      # A parameter of its own, not two more rows of segment_embed: selectors trained without frame
+      # tokens keep their parameter shapes.
+      fseg = self.param('frame_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
+      chex.assert_shape(frames, ((b, None, d), (b, None, d)))
+      x = jnp.concatenate([x] + [(f + fseg[k]).astype(dt) for k, f in enumerate(frames)], 1)
+      mask = jnp.concatenate([mask] + [jnp.ones(f.shape[:2], bool) for f in frames], 1)
     x = layers.Fusion(self.depth, self.heads, dt)(layers.zero_padding(x, mask), mask)
-    qo, bo = x[:, :self.length], x[:, -kb:]
+    nb = self.length + na + prompt.shape[1]
+    qo, bo = x[:, :self.length], x[:, nb:nb + kb]
     words = nn.Dense(self.vocab_size, dtype=dt, name='word_head')(qo)
     key = nn.Dense(d, dtype=dt, name='ref_query')(qo)
     keys = nn.Dense(d, dtype=dt, name='ref_key')(bo)
@@ -77,11 +88,15 @@ def decode_subprompt(logits: dict):
   return tokens, ref, mask
 
 
-def selector_loss(logits: dict, tokens, img_ref, mask, ref_weight: float = 1.0):
+def selector_loss(logits: dict, tokens, img_ref, mask, ref_weight: float = 1.0, allowed=None):
   """(loss, metrics) against the rollouts' sub-prompts (tokens / img_ref / mask [B, Ls]): cross-entropy of
   the word at every position (PAD after the end), plus ref_weight x that of the bank slot at each <img>.
+  allowed (bool [B, Kb], optional): the bank slots the first image token (the object to move) may name,
+  as allowed_first_objects gives; there the term is minus the log of their summed probability, so that
+  the head is not taught the oracle's tie-break between equally valid objects. With each row one-hot at
+  the target's slot it is the plain cross-entropy.
   metrics: word_acc (positions), ref_acc (<img> positions) and exact (whole sub-prompts right, which is
-  what E is shown)."""
+  what E is shown), all against the oracle's choice; with `allowed` also exact_set (right_up_to_order)."""
   b, ls = tokens.shape
   chex.assert_shape(logits['tokens'], (b, ls, None))
   chex.assert_shape(logits['ref'], (b, ls, None))
@@ -90,13 +105,23 @@ def selector_loss(logits: dict, tokens, img_ref, mask, ref_weight: float = 1.0):
   is_ref = mask & (tokens == IMG)
   ref_target = jnp.clip(img_ref, 0, logits['ref'].shape[-1] - 1)
   ref_ce = optax.softmax_cross_entropy_with_integer_labels(logits['ref'], ref_target)
+  if allowed is not None:
+    chex.assert_shape(allowed, (b, logits['ref'].shape[-1]))
+    first = jnp.arange(ls)[None] == jnp.argmax(is_ref, -1)[:, None]
+    ref = logits['ref']
+    set_ce = (jax.nn.logsumexp(ref, -1)
+              - jax.nn.logsumexp(jnp.where(allowed[:, None, :], ref, NEG), -1))
+    ref_ce = jnp.where(first & allowed.any(-1)[:, None], set_ce, ref_ce)
   n_ref = jnp.maximum(is_ref.sum(), 1)
   loss = word_ce.mean() + ref_weight * jnp.sum(jnp.where(is_ref, ref_ce, 0.0)) / n_ref
-  pred_tok, pred_ref, _ = decode_subprompt(logits)
+  pred = decode_subprompt(logits)
+  pred_tok, pred_ref, _ = pred
   word_ok = pred_tok == target
   ref_ok = pred_ref == jnp.where(is_ref, img_ref, -1)
   metrics = {'word_acc': word_ok.mean(), 'ref_acc': jnp.sum(ref_ok & is_ref) / n_ref,
              'exact': jnp.mean(jnp.all(word_ok & ref_ok, axis=-1))}
+  if allowed is not None:
+    metrics['exact_set'] = jnp.mean(right_up_to_order(pred, (tokens, img_ref, mask), allowed))
   return loss, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
 
 
@@ -125,3 +150,24 @@ def right_up_to_order(pred, target, allowed):
   first_ok = jnp.take_along_axis(allowed, jnp.clip(p_slot, 0)[:, None], -1)[:, 0] & (p_slot >= 0)
   first_ok = jnp.where(first_image_slot(tokens, img_ref, mask) >= 0, first_ok, True)
   return jnp.all(p_tok == jnp.where(mask, tokens, PAD), -1) & jnp.all(rest_ok, -1) & first_ok
+
+
+def allowed_first_objects(tokens, img_ref, mask, valid, step, order_free, kb: int):
+  """bool [B, kb]: the bank slots that step `step`'s sub-prompt may name as the object to move. Always
+  its own first image slot; where order_free (bool [B], the task's attribute), also that of every later
+  valid step whose sub-prompt is the same but for that slot (same_texture: "put {obj} into {base} ."
+  for each object still to do). tokens / img_ref / mask [B, N, Ls]: the episode's sub-prompts (step
+  axis N); valid bool [B, N]; step i32 [B]; kb: the bank's slot count (bank_mask's width). A step
+  without an image token allows nothing."""
+  b, n, ls = tokens.shape
+  chex.assert_shape((img_ref, mask), (b, n, ls))
+  chex.assert_shape(valid, (b, n))
+  pick = lambda a: jnp.take_along_axis(a, step[:, None, None], 1)          # [B, 1, Ls]
+  cur_tok, cur_ref, cur_mask = pick(tokens), pick(img_ref), pick(mask)
+  cur_is_ref = cur_mask & (cur_tok == IMG)
+  first = (jnp.arange(ls) == jnp.argmax(cur_is_ref, -1)[..., None]) & cur_is_ref
+  same = jnp.all((tokens == cur_tok) & (mask == cur_mask) & ((img_ref == cur_ref) | first), -1)
+  j = jnp.arange(n)[None]
+  use = valid & same & jnp.where(order_free[:, None], j >= step[:, None], j == step[:, None])
+  slots = first_image_slot(tokens, img_ref, mask)                          # [B, N]
+  return jnp.any(use[..., None] & (slots[..., None] == jnp.arange(kb)), 1)

@@ -60,6 +60,7 @@ class OnDeviceSource(_Source):
     self._rollout = rollout
     self._fns, self._exe = {}, None
     self.pushes = []   # per task: its primitive is a push (the batches' `push`)
+    self.order_free = []   # per task: its order is free (the batches' `sub_allowed`)
     self.oracle_stats: dict[int, dict] = {}
     for t in self.tasks:
       cfg = env_config.copy_and_resolve_references()
@@ -67,6 +68,7 @@ class OnDeviceSource(_Source):
       env = envlib.make_env(t, level, cfg)
       self._fns[t] = rollout.make_rollout_fn(env)
       self.pushes.append(env.task.primitive == 'push')
+      self.order_free.append(env.task.order_free)
 
   def _executables(self, keys: dict) -> dict:
     """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
@@ -82,7 +84,7 @@ class OnDeviceSource(_Source):
     parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
     # Oracle outcomes of every episode generated, per refresh (a resumed run overwrites, not adds).
     self.oracle_stats[refresh] = {t: self._rollout.oracle_stats(p) for t, p in zip(self.tasks, parts)}
-    out = datalib.concat_chains(parts, self.pushes)
+    out = datalib.concat_chains(parts, self.pushes, self.order_free)
     if not bool(jnp.any(out['success'])):
       raise RuntimeError(f'refresh {refresh}: no successful oracle episode among {len(parts)} x '
                          f'{self.episodes}; raise data.episodes_per_refresh')
@@ -94,7 +96,7 @@ class DatasetSource(_Source):
     super().__init__(batch_size, seed)
     from envs import dataset
     from envs.tabletop.tasks import registry
-    parts, push = [], []
+    parts, push, order_free = [], [], []
     for d in dirs:
       meta = dataset.open_meta(d)
       if meta['split'] != 'train':
@@ -103,8 +105,10 @@ class DatasetSource(_Source):
       want.task, want.level = meta['task'], meta['level']
       _, arrays = dataset.load(d, expect_env_config=want)
       parts.append(arrays)
-      push.append(registry.get_task(meta['task'], meta['level']).primitive == 'push')
-    self._all = datalib.to_device(datalib.concat_chains(parts, push))
+      task = registry.get_task(meta['task'], meta['level'])
+      push.append(task.primitive == 'push')
+      order_free.append(task.order_free)
+    self._all = datalib.to_device(datalib.concat_chains(parts, push, order_free))
 
   def chains(self, refresh: int) -> dict:
     return self._all

@@ -148,15 +148,20 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
   return loss_fn
 
 
-def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = False):
+def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = False,
+                     target: str = 'oracle'):
   """The step selector against the step's sub-prompt (selector.selector_loss), from S(x_0, x_i, P);
-  through_align: the gradient reaches S's alignment module (which trainable_mask then trains)."""
+  through_align: the gradient reaches S's alignment module (which trainable_mask then trains);
+  target 'any_order': the object to move may be any of the batch's sub_allowed (the train config's
+  select.target)."""
+  if target not in ('oracle', 'any_order'):
+    raise ValueError(f"select target must be 'oracle' or 'any_order', got {target!r}")
   def loss_fn(params, batch, rng):
     del rng
     logits = models.select_logits(params, batch['x0'], batch['xi'], Prompt.from_batch(batch),
                                   through_align=through_align)
     return selector.selector_loss(logits, batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
-                                  ref_weight)
+                                  ref_weight, batch['sub_allowed'] if target == 'any_order' else None)
   return loss_fn
 
 
@@ -207,7 +212,8 @@ def make_loss(stage: str, models, c):
   if stage == 'policy':
     return make_policy_loss(models, c.policy.head, float(c.policy.get('imagined', 0.0)))
   if stage == 'select':
-    return make_select_loss(models, float(c.select.ref_weight), bool(c.select.get('train_align', False)))
+    return make_select_loss(models, float(c.select.ref_weight), bool(c.select.get('train_align', False)),
+                            str(c.select.get('target', 'oracle')))
   raise ValueError(f"stage must be 'align', 'diffusion', 'policy' or 'select', got {stage!r}")
 
 

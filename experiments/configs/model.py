@@ -41,8 +41,10 @@ def _base() -> ml_collections.ConfigDict:
   c.mask_head = ml_collections.ConfigDict(dict(hidden=96))
   # selector: the step selector on S's tokens (nn/selector.py), which predicts the step's sub-prompt for a
   # sub-prompt-trained E (--method select_subprompt); depth 0 = none (every planner before session 48;
-  # an absent section means 0). length: the sub-prompt's tokens, the env's subprompt_len.
-  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8))
+  # an absent section means 0). length: the sub-prompt's tokens, the env's subprompt_len. frame_tokens:
+  # the head also reads V's patch tokens of x_0 and x_i (where each object started and stands now);
+  # absent means False.
+  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False))
   c.unet = ml_collections.ConfigDict(dict(
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
@@ -185,6 +187,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('selector.depth', sel.get('depth'), 'an integer in [0, 4] (0 = no step selector)')
   if not isinstance(sel.get('length', 8), int) or not 4 <= sel.get('length', 8) <= 32:
     bad('selector.length', sel.get('length'), "an integer in [4, 32] (the env's subprompt_len)")
+  if not isinstance(sel.get('frame_tokens', False), bool):
+    bad('selector.frame_tokens', sel.get('frame_tokens'), 'True or False')
   aw = c.abstract.get('width', 0)
   if not isinstance(aw, int) or not (aw == 0 or 16 <= aw <= 1024) or (aw and aw % c.heads):
     bad('abstract.width', aw, f'0 (= token_width) or [16, 1024] divisible by heads={c.heads}')

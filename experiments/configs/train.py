@@ -26,6 +26,7 @@ SOURCES = ('auto', 'ondevice', 'dataset', 'synthetic')
 # Stage-2 variants: CoTDiffusion, and the SuSIE-style baselines (the same E trained without the
 # alignment module, conditioned on the task prompt or on the privileged step-wise sub-prompt).
 DIFFUSION_VARIANTS = ('cotdiff', 'susie', 'susie_subprompt')
+SELECT_TARGETS = ('oracle', 'any_order')   # the step selector's target (select.target)
 
 
 def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
@@ -90,8 +91,12 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # (a susie_subprompt planner, whose E draws the sub-prompts it predicts); ref_weight weighs the bank-slot
   # term against the word term; train_align: S's alignment module is fine-tuned with it (E of a sub-prompt
   # planner never reads S; V and the prompt encoder, which E reads, stay frozen either way). The head's
-  # size is the model config's selector.depth.
-  c.select = ml_collections.ConfigDict(dict(ema_decay=0.99, ref_weight=1.0, train_align=False))
+  # size is the model config's selector.depth. target: 'oracle' = the oracle's object at every step;
+  # 'any_order' = in an order-free task (the task attribute) any object a later step of the episode moves
+  # with the same wording is right too (selector.allowed_first_objects), so the oracle's tie-break by
+  # slot index is not taught.
+  c.select = ml_collections.ConfigDict(dict(ema_decay=0.99, ref_weight=1.0, train_align=False,
+                                            target='oracle'))
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
@@ -166,6 +171,8 @@ def validate_select(c, bad) -> None:
         'the predicted sub-prompts was trained on sub-prompts)')
   if not 0 <= c.select.ref_weight <= 100:
     bad('select.ref_weight', c.select.ref_weight, '[0, 100]')
+  if c.select.get('target', 'oracle') not in SELECT_TARGETS:
+    bad('select.target', c.select.target, ' or '.join(map(repr, SELECT_TARGETS)))
 
 
 def validate_imagined(c, bad) -> None:

@@ -27,26 +27,25 @@ def main(argv):
   import numpy as np
   from cotdiff_jax import models as models_lib
   from cotdiff_jax.nn import selector
+  from envs.tabletop.tasks import registry
   models, params, prov = cli.load_trained(c, ('planner',))
   pp = params['planner']
   @jax.jit
-  def score(p, x0, xi, pr, t, r, m, allowed):
-    logits = models.select_logits(p, x0, xi, pr)   # one selector pass for both scores
-    loose = selector.right_up_to_order(selector.decode_subprompt(logits), (t, r, m), allowed)
-    return {**selector.selector_loss(logits, t, r, m)[1], 'exact_any_order': loose.mean()}
+  def score(p, x0, xi, pr, t, r, m, allowed, allowed_any):
+    logits = models.select_logits(p, x0, xi, pr)   # one selector pass for every score
+    loose = selector.right_up_to_order(selector.decode_subprompt(logits), (t, r, m), allowed_any)
+    return {**selector.selector_loss(logits, t, r, m, allowed=allowed)[1], 'exact_any_order': loose.mean()}
   rows = []
   for task in c.tasks:
     chain = _FLAGS.oracle_chain(c, task)
     prompt = models_lib.Prompt.from_batch(chain)
     frames, valid = chain['frames'], np.asarray(chain['action_valid']).astype(bool)
-    sums, counts, n, by_step, n_by_step, loose_by_step = {}, {}, 0, [], [], []
-    # The objects each episode's oracle moves from step k on ([B, steps, Kb]): where several are equally
-    # valid next moves (same_texture, same_shape, rearrange) its tie-break picks one of them.
-    moved = np.asarray(selector.first_image_slot(chain['sub_tokens'], chain['sub_img_ref'], chain['sub_mask']))
-    moved = np.where(valid, moved, -1)
+    sums, counts, n, by_step, n_by_step, loose_by_step, set_by_step = {}, {}, 0, [], [], [], []
+    subs = tuple(np.asarray(chain[f]) for f in ('sub_tokens', 'sub_img_ref', 'sub_mask'))
     kb = np.asarray(chain['bank_mask']).shape[-1]
-    named = (moved[..., None] == np.arange(kb)) & (moved[..., None] >= 0)
-    later = np.flip(np.cumsum(np.flip(named, 1), 1), 1) > 0
+    free = np.full(valid.shape[:1], registry.get_task(task, c.level).order_free)
+    allowed_at = lambda k, f: np.asarray(selector.allowed_first_objects(
+        *subs, valid, np.full(valid.shape[:1], k, np.int32), f, kb))
     for k in range(valid.shape[1]):
       idx = np.flatnonzero(valid[:, k])
       if not idx.size:
@@ -54,24 +53,28 @@ def main(argv):
       pick = lambda x: np.asarray(x)[idx]
       tokens, img_ref, mask = (pick(chain[f][:, k]) for f in ('sub_tokens', 'sub_img_ref', 'sub_mask'))
       m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens, img_ref, mask,
-                later[idx, k])
+                allowed_at(k, free)[idx], allowed_at(k, np.ones_like(free))[idx])
       # Each metric's mean over its own units: steps, word positions, image tokens.
-      units = {'exact': idx.size, 'exact_any_order': idx.size, 'word_acc': mask.shape[0] * mask.shape[1],
-               'ref_acc': int(np.sum(mask & (tokens == selector.IMG)))}
+      units = {'exact': idx.size, 'exact_set': idx.size, 'exact_any_order': idx.size,
+               'word_acc': mask.shape[0] * mask.shape[1], 'ref_acc': int(np.sum(mask & (tokens == selector.IMG)))}
       for key, v in m.items():
         sums[key] = sums.get(key, 0.0) + float(v) * units[key]
         counts[key] = counts.get(key, 0) + units[key]
       loose_by_step.append(float(m['exact_any_order']))
+      set_by_step.append(float(m['exact_set']))
       n += idx.size
       by_step.append(float(m['exact']))
       n_by_step.append(int(idx.size))
     # Per env step: a step-0 choice needs only the prompt and x_0; later ones need what is done already.
     row = dict(task=task, steps=n, exact_by_step=by_step, steps_by_step=n_by_step,
-               exact_any_order_by_step=loose_by_step, **{k: v / max(counts[k], 1) for k, v in sums.items()})
+               exact_set_by_step=set_by_step, exact_any_order_by_step=loose_by_step,
+               **{k: v / max(counts[k], 1) for k, v in sums.items()})
     rows.append(row)
     print(f"[selector_accuracy] {task}: whole sub-prompts {row['exact']:.3f}, words {row['word_acc']:.3f}, "
           f"bank slots {row['ref_acc']:.3f}, steps {n}; whole by env step "
-          f"{' '.join(f'{x:.2f}' for x in by_step)}; any later object allowed {row['exact_any_order']:.3f} "
+          f"{' '.join(f'{x:.2f}' for x in by_step)}; the task's order allowed {row['exact_set']:.3f} "
+          f"({' '.join(f'{x:.2f}' for x in set_by_step)}); any later object allowed "
+          f"{row['exact_any_order']:.3f} "
           f"({' '.join(f'{x:.2f}' for x in loose_by_step)})", flush=True)
     _FLAGS.write_rows(c, rows, prov)
 

@@ -82,6 +82,10 @@ class Task(Protocol):
   name: str
   family: str
   primitive: str  # 'pick_place' or 'push'
+  # The goal is met whatever order its equally worded steps take (same_texture's two objects, rearrange's
+  # objects): the oracle then breaks the tie by slot index, an arbitrary choice a learned step selector
+  # need not copy (selector.allowed_first_objects).
+  order_free: bool
 
   def sample(self, key: jax.Array, level: str, cfg) -> EpisodeSpec:
     """Scene, goals and prompt. Rejection sampling stays inside, with cfg.placement_tries per object."""

@@ -104,6 +104,10 @@ class Combo:
     return self.base.primitive
 
   @property
+  def order_free(self) -> bool:
+    return self.base.order_free   # the appended step is worded otherwise than the base's
+
+  @property
   def level(self) -> str:
     return 'L3-combo'
 

@@ -289,6 +289,7 @@ class Sweep:
   touching: bool = False
   family: str = 'constraints'
   primitive: str = 'push'
+  order_free: bool = False   # a push can knock a block still to do; the oracle orders them to avoid it
 
   @property
   def name(self) -> str:

@@ -172,6 +172,12 @@ class Rearrange:
     return 'rearrange_then_restore' if self.restore else 'rearrange'
 
   @property
+  def order_free(self) -> bool:
+    # Targets and starts are placed clear of each other, so the dragged objects go in any order; a
+    # restore may find its start taken by an object of phase 1, so the oracle's order stands there.
+    return not self.restore
+
+  @property
   def max_oracle_steps(self) -> int:
     return config.MAX_ORACLE_STEPS[self.name]
 

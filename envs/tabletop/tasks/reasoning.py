@@ -261,6 +261,7 @@ class _ReasoningTask:
   name: str = ''
   family: str = 'reasoning'
   primitive: str = 'pick_place'
+  order_free: bool = False
 
   # --- to be provided by each task ---------------------------------------------------------------
   template: str = ''
@@ -607,10 +608,10 @@ class _PickInOrderThenRestore(_ReasoningTask):
 # ---------------------------------------------------------------------------------------------------
 
 SAME_TEXTURE = _GroupIntoBase(
-    name='same_texture', by='texture',
+    name='same_texture', by='texture', order_free=True,
     template='Put all objects with the same texture as {base_obj} into it .')
 SAME_SHAPE = _GroupIntoBase(
-    name='same_shape', by='profile',
+    name='same_shape', by='profile', order_free=True,
     template='Put all objects with the same profile as {base_obj} into it .')
 MANIPULATE_OLD_NEIGHBOR = _ManipulateOldNeighbor(
     name='manipulate_old_neighbor',
