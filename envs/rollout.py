@@ -81,9 +81,29 @@ def planned_subprompts(env: envlib.TabletopEnv, state0):
   return seq['sub_tokens'], seq['sub_img_ref'], seq['sub_mask']
 
 
-def episode_rollout(env: envlib.TabletopEnv, key):
-  """One oracle episode (unbatched): reset, then N oracle steps in a scan."""
+# Folded into an episode's key for its shuffled tie order: the episode's own draws stay as they are.
+TIE_SALT = 0x7135
+
+
+def shuffle_ties(env: envlib.TabletopEnv, state, key):
+  """The state with the oracle's tie order (goal['tie_order']) a random permutation drawn from `key`,
+  where the task is order free (base.Task.order_free); otherwise unchanged. Why: the oracle breaks ties
+  between equally valid objects by slot order, so a learned step selector trained on its episodes
+  sees the same object first every time, and with a set-valued target (selector.allowed_first_objects)
+  "always name the last one" would be right on every training step; shuffled episodes show every order."""
+  goal = state.spec.goal
+  if not env.task.order_free or 'tie_order' not in goal:
+    return state
+  order = jax.random.permutation(jax.random.fold_in(key, TIE_SALT), goal['tie_order'].shape[0])
+  return state.replace(spec=state.spec.replace(goal=dict(goal, tie_order=order.astype(jnp.int32))))
+
+
+def episode_rollout(env: envlib.TabletopEnv, key, shuffled_ties: bool = False):
+  """One oracle episode (unbatched): reset, then N oracle steps in a scan; shuffled_ties: the oracle
+  breaks ties in a random order (shuffle_ties), not the benchmark's."""
   state0 = env.reset(key)
+  if shuffled_ties:
+    state0 = shuffle_ties(env, state0, key)
   final, seq = _oracle_scan(env, state0)
   obj0 = env.obj_state(state0)
   first = lambda x: x[None]
@@ -160,11 +180,12 @@ def episode_keys(task: str, level: str, split: str, seed: int, start: int, count
   return jax.vmap(lambda i: envlib.episode_key(task, level, split, seed, i))(idx)
 
 
-def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None):
-  """jitted keys [B] -> chain dict with leading axis B, sharded over `mesh` (default: all devices)."""
+def make_rollout_fn(env: envlib.TabletopEnv, mesh: Mesh | None = None, shuffled_ties: bool = False):
+  """jitted keys [B] -> chain dict with leading axis B, sharded over `mesh` (default: all devices);
+  shuffled_ties: see episode_rollout (training data for a step selector only)."""
   mesh = mesh or device_mesh()
   sharding = NamedSharding(mesh, P('data'))
-  batched = jax.vmap(functools.partial(episode_rollout, env))
+  batched = jax.vmap(functools.partial(episode_rollout, env, shuffled_ties=shuffled_ties))
   jitted = jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
 
   def place(keys):

@@ -2,6 +2,7 @@
 
   python -m experiments.generate_data --task rearrange --episodes 64 --seed 0 --out data/rearrange
   python -m experiments.generate_data --config=experiments/configs/data.py:gpu --task same_shape ...
+  python -m experiments.generate_data --task same_texture --config.shuffled_ties=True ...   # selector data
 
 Rerunning the same command on the same --out resumes after the last complete shard; a different
 request on an existing directory is refused. Writes DIR/meta.json, DIR/shard_*.npz, DIR/summary.json
@@ -52,8 +53,11 @@ def generate(cfg, out_dir: str, progress: bool = True) -> dict:
   data_cfg.validate(cfg)
   env = envlib.make_env(cfg.task, cfg.level, cfg.env)
   meta = dataset.make_meta(env.cfg, cfg.split, cfg.seed, cfg.episodes, cfg.shard_size)
+  shuffled = bool(cfg.get('shuffled_ties', False))
+  if shuffled:   # only then: datasets written before the option existed still resume
+    meta['oracle_ties'] = 'shuffled'
   writer = dataset.Writer(out_dir, meta)
-  run = rollout.make_rollout_fn(env)
+  run = rollout.make_rollout_fn(env, shuffled_ties=shuffled)
   done = set(writer.done_shards())
   todo = [i for i in range(writer.num_shards) if i not in done]
   bar = tqdm(total=cfg.episodes, initial=min(len(done) * cfg.shard_size, cfg.episodes),

@@ -87,7 +87,7 @@ def test_allowed_first_objects_are_later_steps_worded_the_same_in_order_free_tas
                                                       jnp.array([True]), 6)).any()
   from envs.tabletop.tasks import registry
   free = {t: registry.get_task(t, 'L1').order_free for t in registry.task_names()}
-  assert sorted(t for t, f in free.items() if f) == ['rearrange', 'same_shape', 'same_texture']
+  assert sorted(t for t, f in free.items() if f) == ['same_shape', 'same_texture']
   assert registry.get_task('same_texture', 'L3-combo').order_free
 
 

@@ -377,3 +377,49 @@ def test_oracle_replans_and_subprompts():
   np.testing.assert_allclose(np.asarray(a[:2]), np.asarray(a[3:5]))   # turned in place
   broken = moved(done, 1, (0.3, -0.4))
   assert prompts.to_string(*sub(spec, broken, p, cfg.subprompt_len)) == 'Put [img:obj1] into [img:obj6].'
+
+
+def test_the_oracle_breaks_group_ties_in_tie_order_and_shuffle_ties_draws_it():
+  """same_texture / same_shape: the oracle moves the dragged object that goal['tie_order'] ranks first
+  (slot order as sampled, so the benchmark's episodes stay the same), then the other; a rollout's
+  shuffle_ties redraws that order per episode key, and only for order-free tasks."""
+  from types import SimpleNamespace
+
+  from flax import struct
+
+  from envs import rollout
+  mask = jnp.array([False, True, True, False])
+  assert int(base.first_in_order(mask, jnp.arange(4))) == int(jnp.argmax(mask)) == 1
+  assert int(base.first_in_order(mask, jnp.array([0, 3, 1, 2]))) == 2
+  assert int(base.first_in_order(jnp.zeros(4, bool), jnp.array([3, 2, 1, 0]))) == 0
+  for name in ('same_texture', 'same_shape'):
+    task = R.get(name)
+    spec = spec_at(episodes(name)['L1'], 0)
+    np.testing.assert_array_equal(np.asarray(spec.goal['tie_order']), np.arange(KP))
+    obj, p0 = start_state(spec), task.init_progress(spec)
+    flipped = spec.replace(goal=dict(spec.goal, tie_order=jnp.array([1, 0] + list(range(2, KP)))))
+    for s, first in ((spec, 0), (flipped, 1)):
+      action = task.oracle(s, obj, p0)
+      np.testing.assert_allclose(np.asarray(action[:2]), np.asarray(obj.pos[first, :2]), atol=1e-6)
+      tokens, img_ref, mask = task.subprompt(s, obj, p0, 8)
+      assert 1 + first in np.asarray(img_ref)[np.asarray(tokens == prompts.IMG)].tolist()
+      # with the first one in the base, the other comes next
+      b = s.init_pose[KP, :2]
+      action = task.oracle(s, moved(obj, first, b), p0)
+      np.testing.assert_allclose(np.asarray(action[:2]), np.asarray(obj.pos[1 - first, :2]), atol=1e-6)
+
+  @struct.dataclass
+  class Toy:
+    spec: base.EpisodeSpec
+  spec = spec_at(episodes('same_texture')['L1'], 0)
+  keys = jax.random.split(jax.random.key(0), 64)
+  orders = [np.asarray(rollout.shuffle_ties(SimpleNamespace(task=R.get('same_texture')), Toy(spec), k)
+                       .spec.goal['tie_order']) for k in keys]
+  assert all(sorted(o) == list(range(KP)) for o in orders)
+  firsts = [int(o[0] > o[1]) for o in orders]   # slot 1 goes first
+  assert 10 < sum(firsts) < 54, firsts
+  np.testing.assert_array_equal(
+      np.asarray(rollout.shuffle_ties(SimpleNamespace(task=R.get('same_texture')), Toy(spec), keys[0])
+                 .spec.goal['tie_order']), orders[0])   # the same key, the same order
+  kept = rollout.shuffle_ties(SimpleNamespace(task=R.get('pick_in_order_then_restore')), Toy(spec), keys[0])
+  np.testing.assert_array_equal(np.asarray(kept.spec.goal['tie_order']), np.arange(KP))

@@ -52,7 +52,7 @@ class _Source:
 
 class OnDeviceSource(_Source):
   def __init__(self, env_config, tasks, level: str, episodes: int, refresh_every: int, seed: int,
-               batch_size: int):
+               batch_size: int, shuffled_ties: bool = False):
     super().__init__(batch_size, seed)
     from envs import rollout
     from envs.tabletop import env as envlib
@@ -66,7 +66,7 @@ class OnDeviceSource(_Source):
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
       env = envlib.make_env(t, level, cfg)
-      self._fns[t] = rollout.make_rollout_fn(env)
+      self._fns[t] = rollout.make_rollout_fn(env, shuffled_ties=shuffled_ties)
       self.pushes.append(env.task.primitive == 'push')
       self.order_free.append(env.task.order_free)
 
@@ -210,4 +210,4 @@ def make_source(c, batch_size: int) -> _Source:
   if kind == 'synthetic':
     return SyntheticSource(c.env, d.episodes_per_refresh, d.refresh_every, d.seed, batch_size)
   return OnDeviceSource(c.env, d.tasks, d.level, d.episodes_per_refresh, d.refresh_every, d.seed,
-                        batch_size)
+                        batch_size, bool(d.get('shuffled_ties', False)))

@@ -57,6 +57,7 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.data.episodes_per_refresh = 16  # per task; refresh r uses episode indices [r*E, (r+1)*E)
   c.data.refresh_every = 200        # steps between refreshes (0 = never refresh)
   c.data.seed = 0
+  c.data.shuffled_ties = False      # on-device episodes: the oracle's ties shuffled (configs/data.py says why)
 
   c.steps = 300
   c.per_device_batch = 16
@@ -242,6 +243,8 @@ def validate(c, stage: str | None = None) -> None:
     bad('data.episodes_per_refresh', d.episodes_per_refresh, '[1, 65536]')
   if d.refresh_every < 0:
     bad('data.refresh_every', d.refresh_every, '>= 0 (0 = never refresh)')
+  if not isinstance(d.get('shuffled_ties', False), bool):
+    bad('data.shuffled_ties', d.shuffled_ties, 'True or False (on-device episodes only)')
   if not isinstance(c.steps, int) or c.steps < 1:
     bad('steps', c.steps, 'an integer >= 1')
   if not isinstance(c.per_device_batch, int) or not 1 <= c.per_device_batch <= 4096:

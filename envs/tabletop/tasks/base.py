@@ -82,9 +82,9 @@ class Task(Protocol):
   name: str
   family: str
   primitive: str  # 'pick_place' or 'push'
-  # The goal is met whatever order its equally worded steps take (same_texture's two objects, rearrange's
-  # objects): the oracle then breaks the tie by slot index, an arbitrary choice a learned step selector
-  # need not copy (selector.allowed_first_objects).
+  # The goal is met whatever order its equally worded steps take (same_texture's two objects): the oracle
+  # breaks the tie by goal['tie_order'] (slot order unless a rollout shuffles it, shuffle_ties), an
+  # arbitrary choice a learned step selector need not copy (selector.allowed_first_objects).
   order_free: bool
 
   def sample(self, key: jax.Array, level: str, cfg) -> EpisodeSpec:
@@ -127,6 +127,12 @@ def quat_yaw(q):
 
 def wrap_angle(a):
   return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def first_in_order(mask, order):
+  """i32 []: the slot of `mask`'s True entries that `order` (i32, a permutation) ranks first; 0 when
+  none is True. With order = arange, the first True slot (jnp.argmax(mask))."""
+  return jnp.where(mask.any(), jnp.argmin(jnp.where(mask, order, order.shape[0])), 0).astype(jnp.int32)
 
 
 def yaw_error(a, b, symmetry_order):

@@ -171,11 +171,10 @@ class Rearrange:
   def name(self) -> str:
     return 'rearrange_then_restore' if self.restore else 'rearrange'
 
-  @property
-  def order_free(self) -> bool:
-    # Targets and starts are placed clear of each other, so the dragged objects go in any order; a
-    # restore may find its start taken by an object of phase 1, so the oracle's order stands there.
-    return not self.restore
+  # Not order free: a distractor may stand on target 0, and only the oracle's slot order (object 0
+  # first, so the distractor goes first) keeps "any later step worded the same" a set of objects that
+  # can go now; a restore may find its start taken.
+  order_free: bool = False
 
   @property
   def max_oracle_steps(self) -> int:

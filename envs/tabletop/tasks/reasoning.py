@@ -419,7 +419,8 @@ class _GroupIntoBase(_ReasoningTask):
     slots = _set(slots, KP, b, t, jnp.concatenate([base_xy, yaws[3:4]]))
     radius = jnp.where(b == _BOWL, SAME_RADIUS_BOWL, SAME_RADIUS).astype(jnp.float32)
     goal = dict(base=jnp.int32(KP), radius=radius,
-                dragged=jnp.arange(KP) < 2, distractor=jnp.arange(KP) == 2)
+                dragged=jnp.arange(KP) < 2, distractor=jnp.arange(KP) == 2,
+                tie_order=jnp.arange(KP, dtype=jnp.int32))   # the oracle's order (base.Task.order_free)
     return slots, goal, dict(base_obj=1 + KP), {}, jnp.int32(2), failed | ~ok, tries
 
   def _in_base(self, spec, obj):
@@ -440,7 +441,7 @@ class _GroupIntoBase(_ReasoningTask):
   def _main_move(self, spec, obj, progress):
     g = spec.goal
     todo = g['dragged'] & ~self._in_base(spec, obj)
-    k = jnp.argmax(todo)  # all done: re-place object 0 where it is (never executed by the rollout)
+    k = base.first_in_order(todo, g['tie_order'])  # all done: re-place object 0 where it is (never executed)
     spot, turn = _pack_spot(spec, obj, k, g['base'])
     action = _action(obj.pos[k, :2], spot, turn)
     idle = _action(obj.pos[0, :2], obj.pos[0, :2], 0.0)
