@@ -15,6 +15,8 @@ A transition batch is what every training stage consumes:
   sub_allowed bool [B, S]           bank slots the sub-prompt's object to move may be: its own, and in
                                     an order-free task the objects of later steps worded the same
                                     (selector.allowed_first_objects; the step selector's set target)
+  sub_done    bool [B, S]           bank slots whose object the episode moved before step i
+                                    (moved_before; the step selector's done head)
   push        bool [B]              the episode's task pushes (its action is a spatula push)
   yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
   ximag       u8  [B, V, H, W, 3]   the planner's teacher-forced subgoal of step i; only where every
@@ -117,6 +119,16 @@ def moved_symmetry(chains: dict):
   return xp.where(moved.any(-1), sym, 0).astype(np.int32)
 
 
+def moved_before(moved, step, bank_size: int):
+  """bool [B, bank_size]: the bank slots whose object moved in one of the steps before `step` (i32 [B]).
+  moved: bool [B, N, Kp], the chains' per-step moved pickables; bank slot 1 + k holds pickable k's crop
+  (slot 0, the goal scene, is never done)."""
+  b, n, kp = moved.shape
+  before = jnp.arange(n)[None, :, None] < step[:, None, None]
+  done = jnp.any(moved & before, 1)[:, : bank_size - 1]
+  return jnp.zeros((b, bank_size), bool).at[:, 1: 1 + done.shape[1]].set(done)
+
+
 def sample_transitions(chains: dict, key, batch_size: int) -> dict:
   """A batch of (episode, step) pairs drawn uniformly over valid steps of successful episodes."""
   valid = chains['action_valid'] & chains['success'][:, None]
@@ -140,6 +152,7 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
       'bank_images': chains['bank_images'][e], 'bank_mask': chains['bank_mask'][e],
       'sub_tokens': chains['sub_tokens'][e, i], 'sub_img_ref': chains['sub_img_ref'][e, i],
       'sub_mask': chains['sub_mask'][e, i], 'sub_allowed': allowed,
+      'sub_done': moved_before(chains['moved'][e], i, chains['bank_mask'].shape[1]),
       'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i], 'push': flag('push'),
   }
 

@@ -127,7 +127,8 @@ class Planner(nn.Module):
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
     depth = model_option(c, 'selector.depth')
     self.selector = (selector_lib.StepSelector(model_option(c, 'selector.length'), c.vocab_size, depth, c.heads,
-                                               dt) if depth else None)
+                                               dt, bool(model_option(c, 'selector.done_head')))
+                     if depth else None)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
     return policy.encode_prompt(self.vision, self.image_pool, self.prompt, self.cfg.prompt.max_images,
@@ -421,6 +422,7 @@ ABSENT_MEANS = {
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8, 'selector.frame_tokens': False,
+    'selector.done_head': False,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 # Sections added to the model config whole: a config saved before one existed gets it, with what each of
 # its keys' absence means (the others are filled only inside the sections a config already has).

@@ -79,6 +79,21 @@ def test_order_free_parts_allow_every_later_object_worded_the_same():
     np.testing.assert_array_equal(allowed, want)
 
 
+def test_sub_done_marks_the_bank_objects_moved_before_the_step():
+  """Step k of this chain moves pickable k (bank slot k + 1), step 2 moves pickable 0 again: at step i the
+  done slots are those of the objects moved at steps < i, never the goal scene's slot 0."""
+  import jax
+  c = _chain(2, 3, 4, 6, seed=3)
+  moved = np.zeros_like(c['moved'])
+  moved[:, 0, 0] = moved[:, 1, 1] = moved[:, 2, 0] = True
+  c['moved'] = moved
+  batch = jax.device_get(datalib.sample_transitions(datalib.to_device(c), jax.random.PRNGKey(0), 32))
+  want = {0: [0, 0, 0, 0, 0, 0], 1: [0, 1, 0, 0, 0, 0], 2: [0, 1, 1, 0, 0, 0]}
+  assert set(batch['step'].tolist()) == {0, 1, 2}
+  for done, step in zip(batch['sub_done'], batch['step']):
+    np.testing.assert_array_equal(done, np.asarray(want[int(step)], bool))
+
+
 def test_concat_chains_refuses_nothing_it_cannot_pad():
   a = _chain(1, 3, 4, 5)
   with pytest.raises(ValueError):

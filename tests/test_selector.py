@@ -126,12 +126,13 @@ def _fixed_batch(c, model_cfg, slots=4):
   b = batch['xi'].shape[0]
   shape = batch['bank_images'].shape
   bank = np.asarray(jax.random.randint(jax.random.key(5), (b, slots) + shape[2:], 0, 60)).astype(np.uint8)
-  subs = []
+  subs, done = [], np.zeros((b, slots), bool)
   for i in range(b):
     obj, base = 1 + i % (slots - 1), 1 + (i + 1) % (slots - 1)
     bank[i, obj], bank[i, base] = 250, 160
+    done[i, base] = True   # the done head's target: also read off the images
     subs.append(_subprompt(obj, base, model_cfg.selector.length))
-  batch['bank_images'], batch['bank_mask'] = bank, np.ones((b, slots), bool)
+  batch['bank_images'], batch['bank_mask'], batch['sub_done'] = bank, np.ones((b, slots), bool), done
   for k, field in enumerate(('sub_tokens', 'sub_img_ref', 'sub_mask')):
     batch[field] = np.stack([s[k] for s in subs])
   return batch
@@ -154,6 +155,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   # The head also reads V's tokens of x_0 and x_i: the selector_context check below covers that path
   # too (StepSelector without them: test_frame_tokens_are_read_and_add_one_parameter).
   c.model.selector.frame_tokens = True
+  c.model.selector.done_head = True   # and says which objects are done (test_the_done_loss_...)
   with pytest.raises(ValueError, match='init_from'):
     T.validate(c, 'select')
   c.init_from = str(tmp_path / 'rel')
@@ -181,7 +183,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
     st, m = update(st, batch)
     first = float(m["loss"]) if first is None else first
   assert float(m['loss']) < 0.2 * first
-  assert float(m['exact']) > 0.5, m
+  assert float(m["exact"]) > 0.5 and float(m["done_acc"]) > 0.9, m
   for k in trained:   # S, D and E untouched: the selector is a head on them
     for x, y in zip(jax.tree.leaves(st.params[k]), jax.tree.leaves(trained[k])):
       np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -197,7 +199,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   ctx = models.selector_context(st.params, batch['x0'], pr)
   want = models.select_logits(st.params, batch['x0'], batch['xi'], pr)
   got = models.select_logits(st.params, batch['x0'], batch['xi'], pr, ctx)
-  for k in ('tokens', 'ref'):
+  for k in ('tokens', 'ref', 'done'):
     np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-5, atol=1e-5)
 
 
@@ -218,6 +220,34 @@ def test_frame_tokens_are_read_and_add_one_parameter():
   assert base['ref'].shape == (b, 8, 5) and base['tokens'].shape == (b, 8, 40)
 
 
+def test_the_done_loss_scores_object_slots_only_and_its_recall_counts_done_ones():
+  bank_mask = np.array([[True, True, True, True, False]])
+  done = np.array([[False, True, False, False, False]])
+  right = jnp.asarray(np.where(done, 20.0, -20.0))
+  loss, m = selector.done_loss(right, done, bank_mask)
+  assert float(loss) < 1e-6 and float(m['done_acc']) == 1.0 and float(m['done_recall']) == 1.0
+  # 'Never done' is right on two of the three object slots and finds none of the done ones; the goal
+  # scene's slot 0 and the empty slot 4 do not count, whatever they say.
+  never = jnp.asarray(np.array([[20.0, -20.0, -20.0, -20.0, 20.0]]))
+  loss, m = selector.done_loss(never, done, bank_mask)
+  assert float(m['done_acc']) == pytest.approx(2 / 3) and float(m['done_recall']) == 0.0
+  assert float(loss) == pytest.approx(20.0 / 3, rel=1e-4)
+  sel = selector.StepSelector(8, 40, 1, 2, done_head=True)
+  args = (jnp.ones((1, 4, 16)), jnp.ones((1, 3, 16)), jnp.ones((1, 3), bool), jnp.ones((1, 5, 16)),
+          jnp.asarray(bank_mask))
+  variables = sel.init(jax.random.key(0), *args)
+  out = sel.apply(variables, *args)
+  assert out['done'].shape == (1, 5) and out['done'].dtype == jnp.float32
+  # The pointer reads the done probability through a per-position coefficient that starts at zero.
+  assert not np.any(np.asarray(variables['params']['done_weight']['kernel']))
+  lifted = jax.tree.map(lambda x: x, variables)
+  lifted['params']['done_weight']['bias'] = jnp.ones_like(lifted['params']['done_weight']['bias'])
+  moved = sel.apply(lifted, *args)
+  step = np.asarray(moved['ref'] - out['ref'])[0, :, :4]   # the empty slot 4 stays at NEG
+  np.testing.assert_allclose(step, np.broadcast_to(np.asarray(jax.nn.sigmoid(out['done']))[0, :4], step.shape),
+                             rtol=1e-5, atol=1e-5)
+
+
 def test_select_subprompt_refuses_a_planner_without_a_selector():
   from cotdiff_jax import eval as evallib
   from experiments.configs import eval as eval_configs
@@ -234,7 +264,7 @@ def test_select_subprompt_refuses_a_planner_without_a_selector():
 def test_a_config_saved_before_the_selector_reads_as_one_without_it():
   old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
   filled = models_lib.fill_absent(old)
-  assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False}
+  assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False, 'done_head': False}
   assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
   assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
   assert models_lib.model_option(old, 'selector.depth') == 0

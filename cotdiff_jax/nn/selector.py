@@ -14,7 +14,13 @@ Inputs (D width; Na = S's tokens, L' = encoded prompt tokens, Kb = 1+K bank slot
   where each bank object stands now against where it started (S's tokens are trained for what moves
   next, not for what is done).
 Output: {'tokens': f32 [B, Ls, vocab] word logits (PAD where the sub-prompt has ended),
-         'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>)}.
+         'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>),
+         and with done_head (model config selector.done_head) 'done': f32 [B, Kb], the logit that the
+         slot's object has already been moved in this episode (done_loss)}.
+The done head is supervised progress: at tiny scale the pointer, shown the frames, still did not tell
+which of two equally worded objects was already in the base (docs/training.md, session 50); its target
+comes from the rollouts' moved masks, so it costs no labels. Its probability also enters the pointer,
+weighted per sub-prompt position by a learned coefficient (zero at init).
 A pointer, not a class per slot index: a slot index means a different object in every episode, the
 bank image is what says which one it is. Each bank token also carries a learned embedding of its slot
 index, because the oracle breaks ties by it (same_texture and same_shape move the lowest-index object
@@ -42,6 +48,7 @@ class StepSelector(nn.Module):
   depth: int
   heads: int
   dtype: jnp.dtype = jnp.float32
+  done_head: bool = False
 
   @nn.compact
   def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None):
@@ -74,8 +81,34 @@ class StepSelector(nn.Module):
     key = nn.Dense(d, dtype=dt, name='ref_query')(qo)
     keys = nn.Dense(d, dtype=dt, name='ref_key')(bo)
     ref = jnp.einsum('bld,bkd->blk', key, keys).astype(jnp.float32) / jnp.sqrt(float(d))
-    ref = jnp.where(bank_mask[:, None, :], ref, NEG)
-    return {'tokens': words.astype(jnp.float32), 'ref': ref}
+    out = {'tokens': words.astype(jnp.float32)}
+    if self.done_head:
+      # Two layers, not one: 'already in the base' is no linear function of a bank token's appearance.
+      h = nn.gelu(nn.Dense(d, dtype=dt, name='done_hidden')(bo))
+      out['done'] = nn.Dense(1, dtype=dt, name='done_head')(h)[..., 0].astype(jnp.float32)
+      # Each position weighs "already done" into its pointer with a coefficient of its own: same_texture's
+      # object to move is one not done yet, a restore step's one that is. Behind stop_gradient, so the
+      # done head stays what its labels say.
+      weight = nn.Dense(1, dtype=dt, name='done_weight', kernel_init=nn.initializers.zeros)(qo)
+      ref = ref + weight.astype(jnp.float32) * jax.nn.sigmoid(jax.lax.stop_gradient(out['done']))[:, None, :]
+    out['ref'] = jnp.where(bank_mask[:, None, :], ref, NEG)
+    return out
+
+
+def done_loss(done_logits, done, bank_mask):
+  """(loss, metrics): binary cross-entropy of the done head (done_logits f32 [B, Kb]) against `done`
+  (bool [B, Kb], data.moved_before) over the object slots of the bank (bank_mask, slot 0 the goal scene
+  excluded). metrics: done_acc over those slots, done_recall over the slots already done (most slots
+  are not, so the accuracy alone would flatter a head that never says done)."""
+  chex.assert_equal_shape([done_logits, done, bank_mask])
+  use = bank_mask & (jnp.arange(done.shape[1]) > 0)[None]
+  bce = optax.sigmoid_binary_cross_entropy(done_logits, done.astype(jnp.float32))
+  n = jnp.maximum(use.sum(), 1)
+  ok = (done_logits > 0) == done
+  pos = use & done
+  metrics = {'done_acc': jnp.sum(ok & use) / n,
+             'done_recall': jnp.sum(ok & pos) / jnp.maximum(pos.sum(), 1)}
+  return jnp.sum(jnp.where(use, bce, 0.0)) / n, metrics
 
 
 def decode_subprompt(logits: dict):

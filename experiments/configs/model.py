@@ -43,8 +43,9 @@ def _base() -> ml_collections.ConfigDict:
   # sub-prompt-trained E (--method select_subprompt); depth 0 = none (every planner before session 48;
   # an absent section means 0). length: the sub-prompt's tokens, the env's subprompt_len. frame_tokens:
   # the head also reads V's patch tokens of x_0 and x_i (where each object started and stands now);
-  # absent means False.
-  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False))
+  # absent means False. done_head: a head that says which bank objects the episode has already moved,
+  # trained beside the sub-prompt (train config select.done_weight); absent means False.
+  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False, done_head=False))
   c.unet = ml_collections.ConfigDict(dict(
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
@@ -189,6 +190,8 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('selector.length', sel.get('length'), "an integer in [4, 32] (the env's subprompt_len)")
   if not isinstance(sel.get('frame_tokens', False), bool):
     bad('selector.frame_tokens', sel.get('frame_tokens'), 'True or False')
+  if not isinstance(sel.get('done_head', False), bool):
+    bad('selector.done_head', sel.get('done_head'), 'True or False')
   aw = c.abstract.get('width', 0)
   if not isinstance(aw, int) or not (aw == 0 or 16 <= aw <= 1024) or (aw and aw % c.heads):
     bad('abstract.width', aw, f'0 (= token_width) or [16, 1024] divisible by heads={c.heads}')

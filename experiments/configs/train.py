@@ -95,9 +95,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # size is the model config's selector.depth. target: 'oracle' = the oracle's object at every step;
   # 'any_order' = in an order-free task (the task attribute) any object a later step of the episode moves
   # with the same wording is right too (selector.allowed_first_objects), so the oracle's tie-break by
-  # slot index is not taught.
+  # slot index is not taught. done_weight: the weight of the done head's term (model config
+  # selector.done_head; nn/selector.done_loss), which learns from the rollouts' moved masks which bank
+  # objects the episode has already moved.
   c.select = ml_collections.ConfigDict(dict(ema_decay=0.99, ref_weight=1.0, train_align=False,
-                                            target='oracle'))
+                                            target='oracle', done_weight=1.0))
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
@@ -174,6 +176,8 @@ def validate_select(c, bad) -> None:
     bad('select.ref_weight', c.select.ref_weight, '[0, 100]')
   if c.select.get('target', 'oracle') not in SELECT_TARGETS:
     bad('select.target', c.select.target, ' or '.join(map(repr, SELECT_TARGETS)))
+  if not 0 <= c.select.get('done_weight', 1.0) <= 100:
+    bad('select.done_weight', c.select.done_weight, '[0, 100] (used where model.selector.done_head=True)')
 
 
 def validate_imagined(c, bad) -> None:
