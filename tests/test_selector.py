@@ -232,6 +232,9 @@ def test_the_done_loss_scores_object_slots_only_and_its_recall_counts_done_ones(
   loss, m = selector.done_loss(never, done, bank_mask)
   assert float(m['done_acc']) == pytest.approx(2 / 3) and float(m['done_recall']) == 0.0
   assert float(loss) == pytest.approx(20.0 / 3, rel=1e-4)
+  # Balanced: the one done slot (loss 20) weighs as much as the two others (about 0) together.
+  loss, _ = selector.done_loss(never, done, bank_mask, balance=True)
+  assert float(loss) == pytest.approx(10.0, rel=1e-4)
   sel = selector.StepSelector(8, 40, 1, 2, done_head=True)
   args = (jnp.ones((1, 4, 16)), jnp.ones((1, 3, 16)), jnp.ones((1, 3), bool), jnp.ones((1, 5, 16)),
           jnp.asarray(bank_mask))

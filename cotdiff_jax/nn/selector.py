@@ -95,20 +95,25 @@ class StepSelector(nn.Module):
     return out
 
 
-def done_loss(done_logits, done, bank_mask):
+def done_loss(done_logits, done, bank_mask, balance: bool = False):
   """(loss, metrics): binary cross-entropy of the done head (done_logits f32 [B, Kb]) against `done`
   (bool [B, Kb], data.moved_before) over the object slots of the bank (bank_mask, slot 0 the goal scene
-  excluded). metrics: done_acc over those slots, done_recall over the slots already done (most slots
-  are not, so the accuracy alone would flatter a head that never says done)."""
+  excluded); balance: the mean of the done slots' and the other slots' means instead (about one slot
+  in ten is done). metrics: done_acc over those slots, done_recall over the slots already done (most
+  slots are not, so the accuracy alone would flatter a head that never says done)."""
   chex.assert_equal_shape([done_logits, done, bank_mask])
   use = bank_mask & (jnp.arange(done.shape[1]) > 0)[None]
   bce = optax.sigmoid_binary_cross_entropy(done_logits, done.astype(jnp.float32))
   n = jnp.maximum(use.sum(), 1)
   ok = (done_logits > 0) == done
-  pos = use & done
-  metrics = {'done_acc': jnp.sum(ok & use) / n,
-             'done_recall': jnp.sum(ok & pos) / jnp.maximum(pos.sum(), 1)}
-  return jnp.sum(jnp.where(use, bce, 0.0)) / n, metrics
+  pos, neg = use & done, use & ~done
+  n_pos = jnp.maximum(pos.sum(), 1)
+  metrics = {'done_acc': jnp.sum(ok & use) / n, 'done_recall': jnp.sum(ok & pos) / n_pos}
+  if not balance:
+    return jnp.sum(jnp.where(use, bce, 0.0)) / n, metrics
+  mean_neg = jnp.sum(jnp.where(neg, bce, 0.0)) / jnp.maximum(neg.sum(), 1)
+  mean_pos = jnp.sum(jnp.where(pos, bce, 0.0)) / n_pos
+  return jnp.where(pos.any(), 0.5 * (mean_pos + mean_neg), mean_neg), metrics
 
 
 def decode_subprompt(logits: dict):

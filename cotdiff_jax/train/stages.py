@@ -149,12 +149,12 @@ def make_diffusion_loss(models, forward: bool = True, backward: bool = True, mas
 
 
 def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = False,
-                     target: str = 'oracle', done_weight: float = 1.0):
+                     target: str = 'oracle', done_weight: float = 1.0, done_balance: bool = False):
   """The step selector against the step's sub-prompt (selector.selector_loss), from S(x_0, x_i, P);
   through_align: the gradient reaches S's alignment module (which trainable_mask then trains);
   target 'any_order': the object to move may be any of the batch's sub_allowed (the train config's
   select.target); where the selector has a done head, plus done_weight x its term against the batch's
-  sub_done (selector.done_loss)."""
+  sub_done (selector.done_loss, class-balanced with done_balance)."""
   if target not in ('oracle', 'any_order'):
     raise ValueError(f"select target must be 'oracle' or 'any_order', got {target!r}")
   def loss_fn(params, batch, rng):
@@ -164,7 +164,7 @@ def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = Fals
     loss, aux = selector.selector_loss(logits, batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
                                        ref_weight, batch['sub_allowed'] if target == 'any_order' else None)
     if 'done' in logits:
-      done, m = selector.done_loss(logits['done'], batch['sub_done'], batch['bank_mask'])
+      done, m = selector.done_loss(logits['done'], batch['sub_done'], batch['bank_mask'], done_balance)
       loss, aux = loss + done_weight * done, {**aux, **m, 'loss_done': done}
     return loss, aux
   return loss_fn
@@ -218,7 +218,8 @@ def make_loss(stage: str, models, c):
     return make_policy_loss(models, c.policy.head, float(c.policy.get('imagined', 0.0)))
   if stage == 'select':
     return make_select_loss(models, float(c.select.ref_weight), bool(c.select.get('train_align', False)),
-                            str(c.select.get('target', 'oracle')), float(c.select.get('done_weight', 1.0)))
+                            str(c.select.get('target', 'oracle')), float(c.select.get('done_weight', 1.0)),
+                            bool(c.select.get('done_balance', False)))
   raise ValueError(f"stage must be 'align', 'diffusion', 'policy' or 'select', got {stage!r}")
 
 

@@ -97,9 +97,10 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   # with the same wording is right too (selector.allowed_first_objects), so the oracle's tie-break by
   # slot index is not taught. done_weight: the weight of the done head's term (model config
   # selector.done_head; nn/selector.done_loss), which learns from the rollouts' moved masks which bank
-  # objects the episode has already moved.
+  # objects the episode has already moved; done_balance: that term class-balanced (the done slots'
+  # mean and the others' weigh the same).
   c.select = ml_collections.ConfigDict(dict(ema_decay=0.99, ref_weight=1.0, train_align=False,
-                                            target='oracle', done_weight=1.0))
+                                            target='oracle', done_weight=1.0, done_balance=False))
 
   if preset == 'gpu':
     c.model.dtype = 'bfloat16'
