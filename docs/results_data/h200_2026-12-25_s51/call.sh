@@ -5,7 +5,7 @@
 # needed to measure it; session 47's sub-prompt planner was never tracked), trained on the four reasoning
 # tasks' on-device episodes (data seed 5, oracle ties shuffled), the set target, the frame tokens and the
 # class-balanced done term x3 (tiny v9's switches), 3000 steps; then selector_accuracy (eval split, seed 7).
-# usage: COTDIFF_GIT_COMMIT=<sha> [STEPS=3000 XFLAGS=] bash docs/results_data/h100_2026-12-25_s51/call.sh SECONDS
+# usage: COTDIFF_GIT_COMMIT=<sha> [STEPS=3000 XFLAGS=] bash docs/results_data/h200_2026-12-25_s51/call.sh SECONDS
 CALL=${1:-580}; T0=$(date +%s); source experiments/device/setup.sh
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 SEL=runs/gpu_select_done_release; N=${STEPS:-3000}
