@@ -17,6 +17,9 @@ A transition batch is what every training stage consumes:
                                     (selector.allowed_first_objects; the step selector's set target)
   sub_done    bool [B, S]           bank slots whose object the episode moved before step i
                                     (moved_before; the step selector's done head)
+  sub_memory  bool [B, S, 2]        bank slots the episode's sub-prompts before step i named, as the
+                                    object to move (channel 0) or as another image (1)
+                                    (selector.memory_before; the step selector's memory)
   push        bool [B]              the episode's task pushes (its action is a spatula push)
   yaw_symmetry i32 [B]              symmetry order of the object moved in step i (0 = continuous)
   ximag       u8  [B, V, H, W, 3]   the planner's teacher-forced subgoal of step i; only where every
@@ -153,6 +156,8 @@ def sample_transitions(chains: dict, key, batch_size: int) -> dict:
       'sub_tokens': chains['sub_tokens'][e, i], 'sub_img_ref': chains['sub_img_ref'][e, i],
       'sub_mask': chains['sub_mask'][e, i], 'sub_allowed': allowed,
       'sub_done': moved_before(chains['moved'][e], i, chains['bank_mask'].shape[1]),
+      'sub_memory': selector.memory_before(chains['sub_tokens'][e], chains['sub_img_ref'][e],
+                                           chains['sub_mask'][e], valid[e], i, chains['bank_mask'].shape[1]),
       'action': chains['actions'][e, i], 'yaw_symmetry': sym[e, i], 'push': flag('push'),
   }
 

@@ -83,6 +83,9 @@ class EpisodeContext:
   scene: jax.Array | None = None   # f32 [B, V, H, W, 4] goal-scene planes (unet.scene_concat), else None
   start: jax.Array | None = None   # f32 [B, V, H, W, 3] x_0 in [-1, 1] (unet.start_concat), else None
   bank: jax.Array | None = None    # [B, Kb, D] pooled V tokens of the object bank (selector_context), else None
+  # bool [B, Kb, 2]: the bank slots the selector's own earlier sub-prompts named (selector.memory; the
+  # closed loop updates it after every plan step, ClosedLoop.plan), else None
+  memory: jax.Array | None = None
 
 
 @struct.dataclass
@@ -127,7 +130,8 @@ class Planner(nn.Module):
     self.context_segment = self.param('context_segment', nn.initializers.normal(0.02), (2, d), jnp.float32)
     depth = model_option(c, 'selector.depth')
     self.selector = (selector_lib.StepSelector(model_option(c, 'selector.length'), c.vocab_size, depth, c.heads,
-                                               dt, bool(model_option(c, 'selector.done_head')))
+                                               dt, bool(model_option(c, 'selector.done_head')),
+                                               bool(model_option(c, 'selector.memory')))
                      if depth else None)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -153,19 +157,19 @@ class Planner(nn.Module):
     return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
 
   def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None,
-             frames=None):
+             frames=None, memory=None):
     """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
     a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
     module too, which a sub-prompt planner's E never reads. bank: bank_tokens(bank_images) when the
     caller has them (an episode's context), else computed here. frames: (V(x_0), V(x_i)) where the
-    model config's selector.frame_tokens is on."""
+    model config's selector.frame_tokens is on. memory: bool [B, Kb, 2] where selector.memory is on."""
     if self.selector is None:
       raise ValueError('this planner has no step selector (model config selector.depth=0)')
     sg = jax.lax.stop_gradient
     z = z_align if through_align else sg(z_align)
     bank = self.bank_tokens(bank_images) if bank is None else bank
     frames = None if frames is None else tuple(sg(f) for f in frames)
-    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames)
+    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames, memory)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -195,7 +199,9 @@ class Planner(nn.Module):
     if self.selector is not None:
       frames = ((self.vision(x0), self.vision(xi)) if model_option(self.cfg, 'selector.frame_tokens')
                 else None)
-      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames)
+      memory = (jnp.zeros(bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
+                else None)
+      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -291,7 +297,9 @@ class Models:
     prompt alone, computed once per episode instead of at every plan step (select_logits)."""
     ctx = self.episode_context(params, x0, prompt)
     bank = self._apply(params, prompt.bank_images, method=Planner.bank_tokens)
-    return ctx.replace(bank=bank)
+    memory = (jnp.zeros(prompt.bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
+              else None)
+    return ctx.replace(bank=bank, memory=memory)
 
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:
@@ -329,18 +337,26 @@ class Models:
     return bool(model_option(self.cfg, 'selector.depth'))
 
   def select_logits(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None,
-                    through_align: bool = False) -> dict:
+                    through_align: bool = False, memory=None) -> dict:
     """The step selector's {'tokens' [B, Ls, vocab], 'ref' [B, Ls, 1+K]} from S(x_0, x_i, P); with
     `context` (selector_context of the same x0 and prompt) the same, without re-encoding x0, the prompt
-    or the bank."""
+    or the bank. memory (bool [B, Kb, 2], selector.memory only): the slots the episode's earlier
+    sub-prompts named; by default the context's."""
     cond = self.condition(params, x0, xi, prompt, context)
     bank = None if context is None else context.bank
+    if model_option(self.cfg, 'selector.memory'):
+      memory = context.memory if memory is None and context is not None else memory
+      if memory is None:
+        raise ValueError('this step selector reads memory (model config selector.memory): pass memory= '
+                         '(selector.memory_before) or a selector_context that carries it')
+    else:
+      memory = None
     frames = None
     if model_option(self.cfg, 'selector.frame_tokens'):
       v0 = (self._apply(params, x0, method=Planner.vision_tokens) if context is None else context.v0)
       frames = (v0, self._apply(params, xi, method=Planner.vision_tokens))
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, bank, frames, method=Planner.select)
+                       prompt.bank_mask, through_align, bank, frames, memory, method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
     """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""
@@ -422,7 +438,7 @@ ABSENT_MEANS = {
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8, 'selector.frame_tokens': False,
-    'selector.done_head': False,
+    'selector.done_head': False, 'selector.memory': False,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 # Sections added to the model config whole: a config saved before one existed gets it, with what each of
 # its keys' absence means (the others are filled only inside the sections a config already has).

@@ -4,6 +4,7 @@
     states = loop.reset(keys)                                   # keys [B] = env.episode_key(...)
     context = loop.prepare(params, states, x0)                  # V(x_0), encoded prompt: once per episode
     plan = loop.plan(params, states, x0, step_keys, context)    # one plan step for the whole batch
+    context = plan.get('context', context)                      # what a method carries to the next step
     states = loop.step(states, plan['action'])
 
 Methods (the rows of the paper's Tables 1-2):
@@ -19,7 +20,8 @@ Methods (the rows of the paper's Tables 1-2):
                    how to recover
   select_subprompt the sub-prompt planner prompted with the sub-prompt its step selector predicts from
                    S(x_0, x_i, P) (nn/selector.py): no privileged input, the step chosen from the prompt and
-                   the frames and then drawn; not in the paper
+                   the frames and then drawn; not in the paper. A selector with memory also reads the bank
+                   slots its own earlier sub-prompts named, which plan() carries in the context it returns
   oracle_subgoal   the oracle re-plans from the current state, the env simulates that primitive from a copy
                    of the state, and its rendered result is the subgoal; F still sees images only
 
@@ -41,7 +43,7 @@ import numpy as np
 
 from cotdiff_jax import models as models_lib
 from cotdiff_jax.diffusion import guidance, samplers, targets
-from cotdiff_jax.nn import layers
+from cotdiff_jax.nn import layers, selector as selector_lib
 from envs import rollout
 
 METHODS = ('cotdiff', 'abstract', 'susie', 'susie_subprompt', 'susie_subprompt_plan', 'select_subprompt',
@@ -252,9 +254,12 @@ class ClosedLoop:
 
   def plan(self, params, states, x0, keys, context=None, avoid=None):
     """One plan step for the batch -> {'action' f32 [B, 6], 'subgoal' u8 [B, V, H, W, 3],
-    'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target'}.
+    'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target',
+    and 'context' where the method carries state from step to step: the context to pass next time
+    (select_subprompt with a memory selector, its memory grown by this step's sub-prompt)}.
 
-    context: prepare()'s output for this batch, or None (then recomputed here; same result).
+    context: prepare()'s output for this batch, or None (then recomputed here; same result), or the
+    'context' an earlier plan() returned; a memory selector needs it.
     avoid: policy.decode's tried primitives (pick_xy [B, M, 2], place_xy [B, M, 2], mask [B, M]) or None;
     used only when retry_radius > 0.
     oracle_subgoal simulates the oracle's primitive with the same compiled env step the loop uses
@@ -282,10 +287,15 @@ class ClosedLoop:
       logits = m.abstract_apply(params['abstract'], obs, episode_prompt(states))
       action = self._decode(logits, avoid, 'abstract')
       return {'action': action, 'subgoal': jnp.zeros_like(obs), 'target_pos': target, 'has_target': False}
+    carried = {}
     if subgoal is None:
       if method in SUBPROMPT_METHODS:
         sub = (m.select_subprompt(params['planner'], x0, obs, episode_prompt(states), context)
                if method == 'select_subprompt' else self.step_subprompt(states, context))
+        if method == 'select_subprompt' and context is not None and context.memory is not None:
+          # The selector's memory: what it named now counts as named from the next step on.
+          named = selector_lib.subprompt_slots(*sub, context.memory.shape[1])
+          carried = {'context': context.replace(memory=context.memory | named)}
         prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:
         prompt = episode_prompt(states)
@@ -294,7 +304,7 @@ class ClosedLoop:
                            context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
     action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid, 'policy')
-    return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False}
+    return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False, **carried}
 
 
 def planned_step(planned, steps):

@@ -943,6 +943,30 @@ def test_paired_figure_draws_each_interval_where_its_numbers_put_it(tmp_path):
   assert compare.main([str(pa), str(tmp_path / 'missing.json')]) == 2   # a clear error, no traceback
 
 
+def test_run_batch_passes_the_context_a_plan_step_returns_to_the_next_one(setup):
+  # A memory selector's state lives in the context plan() returns (ClosedLoop.plan); run_batch must
+  # hand each step the context of the step before, not prepare()'s again.
+  env, models, params, loop = setup
+  seen = []
+
+  class Counting:
+    def __getattr__(self, name):
+      return getattr(loop, name)
+
+    def prepare(self, params_, states, x0):
+      return np.zeros(states.done.shape, np.int32)
+
+    def plan(self, params_, states, x0, keys, context=None, avoid=None):
+      seen.append(np.asarray(context).copy())
+      return dict(loop.plan(params_, states, x0, keys), context=context + 1)
+
+  out = rollouts.run_batch(Counting(), params, rollouts.eval_keys('rearrange', 'L1', 0, 0, 2),
+                           record_images=False)
+  assert len(seen) >= 2 and len(seen) == int(out['valid'].any(0).sum())
+  for t, ctx in enumerate(seen):
+    np.testing.assert_array_equal(ctx, t)
+
+
 def test_planned_step_reads_the_row_of_the_steps_taken_and_keeps_the_last_one_after():
   tokens = np.arange(2 * 4 * 3).reshape(2, 4, 3)
   mask = np.zeros((2, 4, 3), bool)

@@ -133,6 +133,7 @@ def _fixed_batch(c, model_cfg, slots=4):
     done[i, base] = True   # the done head's target: also read off the images
     subs.append(_subprompt(obj, base, model_cfg.selector.length))
   batch['bank_images'], batch['bank_mask'], batch['sub_done'] = bank, np.ones((b, slots), bool), done
+  batch['sub_memory'] = np.stack([np.zeros_like(done), done], -1)   # as if an earlier step named the base
   for k, field in enumerate(('sub_tokens', 'sub_img_ref', 'sub_mask')):
     batch[field] = np.stack([s[k] for s in subs])
   return batch
@@ -156,6 +157,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   # too (StepSelector without them: test_frame_tokens_are_read_and_add_one_parameter).
   c.model.selector.frame_tokens = True
   c.model.selector.done_head = True   # and says which objects are done (test_the_done_loss_...)
+  c.model.selector.memory = True      # and reads the batch's sub_memory (test_memory_...)
   with pytest.raises(ValueError, match='init_from'):
     T.validate(c, 'select')
   c.init_from = str(tmp_path / 'rel')
@@ -189,15 +191,20 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
       np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
   # What the closed loop decodes is what the loss scored.
   from cotdiff_jax.models import Prompt
-  tok, ref, mask = models.select_subprompt(st.params, batch['x0'], batch['xi'], Prompt.from_batch(batch))
+  pr = Prompt.from_batch(batch)
+  with pytest.raises(ValueError, match='reads memory'):
+    models.select_logits(st.params, batch['x0'], batch['xi'], pr)
+  # The closed loop's memory starts empty: with the batch's memory in the context the same sub-prompts.
+  ctx = models.selector_context(st.params, batch['x0'], pr)
+  assert ctx.memory.shape == batch['sub_memory'].shape and not np.asarray(ctx.memory).any()
+  ctx = ctx.replace(memory=jnp.asarray(batch['sub_memory']))
+  tok, ref, mask = models.select_subprompt(st.params, batch['x0'], batch['xi'], pr, ctx)
   right = np.all((np.asarray(tok) == np.where(batch['sub_mask'], batch['sub_tokens'], 0))
                  & (np.asarray(ref) == np.where(batch['sub_tokens'] == prompts.IMG, batch['sub_img_ref'], -1)),
                  axis=-1)
   assert right.mean() > 0.5, right
   # The closed loop's fast path, x_0, the prompt and the bank encoded once per episode, gives the same.
-  pr = Prompt.from_batch(batch)
-  ctx = models.selector_context(st.params, batch['x0'], pr)
-  want = models.select_logits(st.params, batch['x0'], batch['xi'], pr)
+  want = models.select_logits(st.params, batch['x0'], batch['xi'], pr, memory=batch['sub_memory'])
   got = models.select_logits(st.params, batch['x0'], batch['xi'], pr, ctx)
   for k in ('tokens', 'ref', 'done'):
     np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-5, atol=1e-5)
@@ -218,6 +225,35 @@ def test_frame_tokens_are_read_and_add_one_parameter():
   moved = sel.apply(with_frames, *args, (frames[0], frames[1].at[:, 0].add(1.0)))
   assert not np.allclose(np.asarray(base['ref']), np.asarray(moved['ref']))
   assert base['ref'].shape == (b, 8, 5) and base['tokens'].shape == (b, 8, 40)
+
+
+def test_memory_is_the_slots_earlier_subprompts_named_and_folds_step_by_step():
+  # An episode of three steps (the third invalid) and a second one of one step: put 3 into 1, put 2 into
+  # 1, then put 4 into 2 (not taken).
+  steps = [[_subprompt(3, 1), _subprompt(2, 1), _subprompt(4, 2)], [_subprompt(2, 4)] * 3]
+  tokens, img_ref, mask = (np.stack([np.stack([s[k] for s in ep]) for ep in steps]) for k in range(3))
+  valid = np.array([[True, True, False], [True, False, False]])
+  kb = 6
+  want = np.zeros((2, kb, 2), bool)
+  for step in range(4):
+    got = np.asarray(selector.memory_before(tokens, img_ref, mask, valid, np.full(2, step, np.int32), kb))
+    np.testing.assert_array_equal(got, want, err_msg=f'step {step}')
+    if step < 3:   # the closed loop's fold: after a step, what its sub-prompt named counts as named
+      named = np.asarray(selector.subprompt_slots(tokens[:, step], img_ref[:, step], mask[:, step], kb))
+      want = want | (named & valid[:, step, None, None])
+  assert want[0, [3, 2], 0].all() and want[0, 1, 1] and want[0].sum() == 3   # 4 and 2 of step 3 not in
+  assert want[1, 2, 0] and want[1, 4, 1] and want[1].sum() == 2
+  sel = selector.StepSelector(8, 40, 1, 2, memory=True)
+  args = (jnp.ones((2, 4, 16)), jnp.ones((2, 3, 16)), jnp.ones((2, 3), bool),
+          jax.random.normal(jax.random.key(2), (2, kb, 16)), jnp.ones((2, kb), bool))
+  with pytest.raises(ValueError, match='reads memory'):
+    sel.init(jax.random.key(0), *args)
+  variables = sel.init(jax.random.key(0), *args, memory=jnp.zeros((2, kb, 2), bool))
+  assert set(variables['params']) - set(selector.StepSelector(8, 40, 1, 2).init(
+      jax.random.key(0), *args)['params']) == {'memory_embed'}
+  empty = sel.apply(variables, *args, memory=jnp.zeros((2, kb, 2), bool))
+  full = sel.apply(variables, *args, memory=jnp.asarray(want))
+  assert not np.allclose(np.asarray(empty['ref']), np.asarray(full['ref']))
 
 
 def test_the_done_loss_scores_object_slots_only_and_its_recall_counts_done_ones():
@@ -267,7 +303,8 @@ def test_select_subprompt_refuses_a_planner_without_a_selector():
 def test_a_config_saved_before_the_selector_reads_as_one_without_it():
   old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
   filled = models_lib.fill_absent(old)
-  assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False, 'done_head': False}
+  assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False, 'done_head': False,
+                                'memory': False}
   assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
   assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
   assert models_lib.model_option(old, 'selector.depth') == 0

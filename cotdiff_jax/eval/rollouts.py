@@ -92,6 +92,7 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
     plan = loop.plan(params, states, x0, _step_keys(keys, t), context,
                      avoid=tuple(map(jnp.asarray, tried)) if loop.retry_radius > 0 else None)
     jax.block_until_ready(plan['action'])
+    context = plan.get('context', context)   # a method that carries state to the next step
     if timing is not None:
       timing.setdefault('plan_seconds', []).append(time.perf_counter() - t0)
     states = loop.step(states, plan['action'])

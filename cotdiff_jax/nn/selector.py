@@ -17,6 +17,13 @@ Output: {'tokens': f32 [B, Ls, vocab] word logits (PAD where the sub-prompt has 
          'ref': f32 [B, Ls, Kb] pointer logits over the bank slots (read where the word is <img>),
          and with done_head (model config selector.done_head) 'done': f32 [B, Kb], the logit that the
          slot's object has already been moved in this episode (done_loss)}.
+With memory (model config selector.memory) the head also takes `memory` bool [B, Kb, 2]: the bank slots
+the episode's earlier sub-prompts named (subprompt_slots: channel 0 as the object to move, 1 as any other
+image), added to each bank token through a learned embedding. Trained on the oracle's earlier sub-prompts
+(memory_before), carried by the closed loop from the selector's own choices.
+Memory is what the done head could not learn: at tiny and at the gpu preset it did not tell which of two
+like objects was already in the base (docs/results_cpu_tiny.md, session 51), which a receding-horizon
+loop knows from its own earlier steps. Its cost: a step that failed still counts as done.
 The done head is supervised progress: at tiny scale the pointer, shown the frames, still did not tell
 which of two equally worded objects was already in the base (docs/training.md, session 50); its target
 comes from the rollouts' moved masks, so it costs no labels. Its probability also enters the pointer,
@@ -49,9 +56,10 @@ class StepSelector(nn.Module):
   heads: int
   dtype: jnp.dtype = jnp.float32
   done_head: bool = False
+  memory: bool = False
 
   @nn.compact
-  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None):
+  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None, memory=None):
     b, na, d = z_align.shape
     chex.assert_shape(prompt, (b, None, d))
     chex.assert_shape(bank, (b, None, d))
@@ -63,9 +71,17 @@ class StepSelector(nn.Module):
       raise ValueError(f'the bank holds {kb} slots; the step selector covers at most {MAX_SLOTS}')
     slot = self.param('slot_embed', nn.initializers.normal(0.02), (MAX_SLOTS, d), jnp.float32)[:kb]
     dt = self.dtype
+    bank = bank + seg[3] + slot
+    if self.memory:
+      if memory is None:
+        raise ValueError('this step selector reads memory (model config selector.memory): pass the bank '
+                         "slots the episode's earlier sub-prompts named (memory_before / subprompt_slots)")
+      chex.assert_shape(memory, (b, kb, 2))
+      embed = self.param('memory_embed', nn.initializers.normal(0.02), (2, d), jnp.float32)
+      bank = bank + memory.astype(jnp.float32) @ embed
     q = jnp.broadcast_to(queries + seg[0], (b, self.length, d)).astype(dt)
     x = jnp.concatenate([q, (z_align + seg[1]).astype(dt), (prompt + seg[2]).astype(dt),
-                         (bank + seg[3] + slot).astype(dt)], 1)
+                         bank.astype(dt)], 1)
     mask = jnp.concatenate([jnp.ones((b, self.length + na), bool), prompt_mask, bank_mask], 1)
     if frames is not None:
       # A parameter of its own, not two more rows of segment_embed: selectors trained without frame
@@ -170,6 +186,29 @@ def first_image_slot(tokens, img_ref, mask):
   first = jnp.argmax(is_ref, -1)
   slot = jnp.take_along_axis(img_ref, first[..., None], -1)[..., 0]
   return jnp.where(is_ref.any(-1), slot, -1).astype(jnp.int32)
+
+
+def subprompt_slots(tokens, img_ref, mask, kb: int):
+  """bool [..., kb, 2]: the bank slots a sub-prompt names (tokens / img_ref / mask [..., Ls]): channel 0 the
+  object to move (its first image token), channel 1 any of its other images (a base, a destination)."""
+  is_ref = mask & (tokens == IMG)
+  slots = jnp.arange(kb)
+  obj = first_image_slot(tokens, img_ref, mask)[..., None] == slots
+  first = jnp.arange(tokens.shape[-1]) == jnp.argmax(is_ref, -1)[..., None]
+  other = is_ref & ~first
+  named = jnp.any(other[..., None] & (img_ref[..., None] == slots), -2)
+  return jnp.stack([obj, named], -1)
+
+
+def memory_before(tokens, img_ref, mask, valid, step, kb: int):
+  """bool [B, kb, 2]: the selector's memory at step `step` (i32 [B]) taught from the episode's own
+  sub-prompts (tokens / img_ref / mask [B, N, Ls], valid bool [B, N]): the slots subprompt_slots names in
+  any valid step before it. The closed loop builds the same from the selector's own choices, one step at
+  a time (ClosedLoop.plan)."""
+  b, n, _ = tokens.shape
+  chex.assert_shape(valid, (b, n))
+  before = valid & (jnp.arange(n)[None] < step[:, None])
+  return jnp.any(before[..., None, None] & subprompt_slots(tokens, img_ref, mask, kb), 1)
 
 
 def right_up_to_order(pred, target, allowed):

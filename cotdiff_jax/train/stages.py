@@ -154,13 +154,14 @@ def make_select_loss(models, ref_weight: float = 1.0, through_align: bool = Fals
   through_align: the gradient reaches S's alignment module (which trainable_mask then trains);
   target 'any_order': the object to move may be any of the batch's sub_allowed (the train config's
   select.target); where the selector has a done head, plus done_weight x its term against the batch's
-  sub_done (selector.done_loss, class-balanced with done_balance)."""
+  sub_done (selector.done_loss, class-balanced with done_balance). A selector with memory reads the
+  batch's sub_memory: the oracle's earlier sub-prompts (teacher forcing)."""
   if target not in ('oracle', 'any_order'):
     raise ValueError(f"select target must be 'oracle' or 'any_order', got {target!r}")
   def loss_fn(params, batch, rng):
     del rng
     logits = models.select_logits(params, batch['x0'], batch['xi'], Prompt.from_batch(batch),
-                                  through_align=through_align)
+                                  through_align=through_align, memory=batch.get('sub_memory'))
     loss, aux = selector.selector_loss(logits, batch['sub_tokens'], batch['sub_img_ref'], batch['sub_mask'],
                                        ref_weight, batch['sub_allowed'] if target == 'any_order' else None)
     if 'done' in logits:

@@ -44,8 +44,11 @@ def _base() -> ml_collections.ConfigDict:
   # an absent section means 0). length: the sub-prompt's tokens, the env's subprompt_len. frame_tokens:
   # the head also reads V's patch tokens of x_0 and x_i (where each object started and stands now);
   # absent means False. done_head: a head that says which bank objects the episode has already moved,
-  # trained beside the sub-prompt (train config select.done_weight); absent means False.
-  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False, done_head=False))
+  # trained beside the sub-prompt (train config select.done_weight); absent means False. memory: the head
+  # also reads which bank objects the episode's earlier sub-prompts named (taught from the oracle's, carried
+  # by the closed loop from its own choices); absent means False.
+  c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False, done_head=False,
+                                              memory=False))
   c.unet = ml_collections.ConfigDict(dict(
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
@@ -188,10 +191,9 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('selector.depth', sel.get('depth'), 'an integer in [0, 4] (0 = no step selector)')
   if not isinstance(sel.get('length', 8), int) or not 4 <= sel.get('length', 8) <= 32:
     bad('selector.length', sel.get('length'), "an integer in [4, 32] (the env's subprompt_len)")
-  if not isinstance(sel.get('frame_tokens', False), bool):
-    bad('selector.frame_tokens', sel.get('frame_tokens'), 'True or False')
-  if not isinstance(sel.get('done_head', False), bool):
-    bad('selector.done_head', sel.get('done_head'), 'True or False')
+  for flag in ('frame_tokens', 'done_head', 'memory'):
+    if not isinstance(sel.get(flag, False), bool):
+      bad(f'selector.{flag}', sel.get(flag), 'True or False')
   aw = c.abstract.get('width', 0)
   if not isinstance(aw, int) or not (aw == 0 or 16 <= aw <= 1024) or (aw and aw % c.heads):
     bad('abstract.width', aw, f'0 (= token_width) or [16, 1024] divisible by heads={c.heads}')

@@ -5,7 +5,8 @@ tokens, over the steps the oracle made, each also by env step; and exact_any_ord
 right when the object to move may be any the oracle's episode moves from that step on (its tie-break
 between equally valid objects not counted; an upper bound where the order matters). With a done head
 (model config selector.done_head) also done_acc and done_recall: which bank objects it calls already
-moved against the oracle episode's moved masks. Closed-loop frames drift from oracle keyframes; this is
+moved against the oracle episode's moved masks. A selector with memory (selector.memory) is given the
+oracle's earlier sub-prompts as its own. Closed-loop frames drift from oracle keyframes; this is
 the selector's accuracy where its inputs are the benchmark's own.
 
   python -m experiments.diagnostics.selector_accuracy --ckpt_dir runs/rsn_select_release \
@@ -34,8 +35,8 @@ def main(argv):
   models, params, prov = cli.load_trained(c, ('planner',))
   pp = params['planner']
   @jax.jit
-  def score(p, x0, xi, pr, t, r, m, allowed, allowed_any, done):
-    logits = models.select_logits(p, x0, xi, pr)   # one selector pass for every score
+  def score(p, x0, xi, pr, t, r, m, allowed, allowed_any, done, memory):
+    logits = models.select_logits(p, x0, xi, pr, memory=memory)   # one selector pass for every score
     loose = selector.right_up_to_order(selector.decode_subprompt(logits), (t, r, m), allowed_any)
     out = {**selector.selector_loss(logits, t, r, m, allowed=allowed)[1], 'exact_any_order': loose.mean()}
     if 'done' in logits:
@@ -60,8 +61,10 @@ def main(argv):
       pick = lambda x: np.asarray(x)[idx]
       tokens, img_ref, mask = (pick(chain[f][:, k]) for f in ('sub_tokens', 'sub_img_ref', 'sub_mask'))
       done = data.moved_before(pick(chain['moved']), np.full(idx.size, k, np.int32), kb)
+      # A selector with memory is shown the oracle's earlier sub-prompts, as in training.
+      memory = selector.memory_before(*(x[idx] for x in subs), valid[idx], np.full(idx.size, k, np.int32), kb)
       m = score(pp, pick(frames[:, 0]), pick(frames[:, k]), jax.tree.map(pick, prompt), tokens, img_ref, mask,
-                allowed_at(k, free)[idx], allowed_at(k, np.ones_like(free))[idx], done)
+                allowed_at(k, free)[idx], allowed_at(k, np.ones_like(free))[idx], done, memory)
       # Each metric's mean over its own units: steps, word positions, image tokens, bank objects.
       objects = int(np.sum(np.asarray(prompt.bank_mask)[idx][:, 1:]))
       units = {'exact': idx.size, 'exact_set': idx.size, 'exact_any_order': idx.size,
