@@ -84,8 +84,12 @@ class EpisodeContext:
   start: jax.Array | None = None   # f32 [B, V, H, W, 3] x_0 in [-1, 1] (unet.start_concat), else None
   bank: jax.Array | None = None    # [B, Kb, D] pooled V tokens of the object bank (selector_context), else None
   # bool [B, Kb, 2]: the bank slots the selector's own earlier sub-prompts named (selector.memory; the
-  # closed loop updates it after every plan step, ClosedLoop.plan), else None
+  # closed loop updates it at every plan step, planner.carry_memory), else None; memory_pending: those the
+  # last plan step named, which join it once that step has changed the frame; memory_frame u8
+  # [B, V, H, W, 3]: the frame that step saw
   memory: jax.Array | None = None
+  memory_pending: jax.Array | None = None
+  memory_frame: jax.Array | None = None
 
 
 @struct.dataclass
@@ -297,9 +301,10 @@ class Models:
     prompt alone, computed once per episode instead of at every plan step (select_logits)."""
     ctx = self.episode_context(params, x0, prompt)
     bank = self._apply(params, prompt.bank_images, method=Planner.bank_tokens)
-    memory = (jnp.zeros(prompt.bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
-              else None)
-    return ctx.replace(bank=bank, memory=memory)
+    if not model_option(self.cfg, 'selector.memory'):
+      return ctx.replace(bank=bank)
+    empty = jnp.zeros(prompt.bank_mask.shape + (2,), bool)
+    return ctx.replace(bank=bank, memory=empty, memory_pending=empty, memory_frame=jnp.asarray(x0))
 
   def condition(self, params, x0, xi, prompt: Prompt | None, context: EpisodeContext | None = None
                 ) -> Condition:

@@ -21,7 +21,8 @@ Methods (the rows of the paper's Tables 1-2):
   select_subprompt the sub-prompt planner prompted with the sub-prompt its step selector predicts from
                    S(x_0, x_i, P) (nn/selector.py): no privileged input, the step chosen from the prompt and
                    the frames and then drawn; not in the paper. A selector with memory also reads the bank
-                   slots its own earlier sub-prompts named, which plan() carries in the context it returns
+                   slots its own earlier sub-prompts named (those of steps that changed the frame), which
+                   plan() carries in the context it returns
   oracle_subgoal   the oracle re-plans from the current state, the env simulates that primitive from a copy
                    of the state, and its rendered result is the subgoal; F still sees images only
 
@@ -62,6 +63,26 @@ NEEDS = {'cotdiff': ('planner', 'policy'), 'abstract': ('abstract',), 'susie': (
          'select_subprompt': ('planner', 'policy'),
          'oracle_subgoal': ('policy',)}
 _ALIGN = guidance.COND_NAMES.index('align')
+# A step "changed nothing" (a stall) when at most STALL_PIXELS pixels, over all views, moved by more than
+# STALL_LEVEL in some channel: a block pushed 5 mm shifts about 20 pixels at 64 x 128, settling none.
+STALL_LEVEL = 16
+STALL_PIXELS = 4
+
+
+def stalled(obs_before, obs_after):
+  """bool [B]: the step left every view as it was (u8 [B, V, H, W, 3] each; numpy or jax arrays)."""
+  xp = jnp if isinstance(obs_after, jax.Array) or isinstance(obs_before, jax.Array) else np
+  diff = xp.abs(obs_after.astype(xp.int16) - obs_before.astype(xp.int16)).max(-1) > STALL_LEVEL
+  return diff.reshape(diff.shape[0], -1).sum(-1) <= STALL_PIXELS
+
+
+def carry_memory(context: models_lib.EpisodeContext, obs):
+  """A memory selector's context for this plan step: what the previous step named (memory_pending)
+  counts as named only if that step changed the frame (memory_frame against obs). Why: a stalled step's
+  object is still to do, and the selector should name it again; a step that moved the wrong object
+  still counts, since the frames alone do not say which one moved."""
+  changed = ~stalled(context.memory_frame, obs)
+  return context.replace(memory=context.memory | (context.memory_pending & changed[:, None, None]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,8 +276,10 @@ class ClosedLoop:
   def plan(self, params, states, x0, keys, context=None, avoid=None):
     """One plan step for the batch -> {'action' f32 [B, 6], 'subgoal' u8 [B, V, H, W, 3],
     'target_pos' f32 [B, Kp, 3] and 'oracle_action' f32 [B, 6] (oracle_subgoal only), 'has_target',
+    'subprompt' (tokens, img_ref, mask) [B, Ls] each for the sub-prompt methods (the one E was shown),
     and 'context' where the method carries state from step to step: the context to pass next time
-    (select_subprompt with a memory selector, its memory grown by this step's sub-prompt)}.
+    (select_subprompt with a memory selector: this step's sub-prompt, which joins its memory at the next
+    step if this one changed the frame, carry_memory)}.
 
     context: prepare()'s output for this batch, or None (then recomputed here; same result), or the
     'context' an earlier plan() returned; a memory selector needs it.
@@ -290,12 +313,14 @@ class ClosedLoop:
     carried = {}
     if subgoal is None:
       if method in SUBPROMPT_METHODS:
+        remembers = method == 'select_subprompt' and context is not None and context.memory is not None
+        if remembers:
+          context = carry_memory(context, obs)
         sub = (m.select_subprompt(params['planner'], x0, obs, episode_prompt(states), context)
                if method == 'select_subprompt' else self.step_subprompt(states, context))
-        if method == 'select_subprompt' and context is not None and context.memory is not None:
-          # The selector's memory: what it named now counts as named from the next step on.
+        if remembers:   # what it names now joins its memory once this step has changed the frame
           named = selector_lib.subprompt_slots(*sub, context.memory.shape[1])
-          carried = {'context': context.replace(memory=context.memory | named)}
+          carried = {'context': context.replace(memory_pending=named, memory_frame=obs)}
         prompt = episode_prompt(states, *models_lib.pad_prompt(*sub, states.spec.prompt_tokens.shape[-1]))
       else:
         prompt = episode_prompt(states)
@@ -304,6 +329,8 @@ class ClosedLoop:
                            context=context if self.uses_context else None)
       subgoal = models_lib.to_uint8(gen)
     action = self._decode(m.policy_apply(params['policy'], obs, subgoal), avoid, 'policy')
+    if method in SUBPROMPT_METHODS:
+      carried['subprompt'] = sub   # what E was told: the records keep it
     return {'action': action, 'subgoal': subgoal, 'target_pos': target, 'has_target': False, **carried}
 
 

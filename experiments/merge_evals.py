@@ -2,6 +2,7 @@
 
   python -m experiments.merge_evals A.json B.json [...] --out ROW.json [--allow decode_push_travel] [--per_family]
       [--seeds 0]
+  python -m experiments.merge_evals EVAL.json.partial [...] --out ROW.json
 
 A row of the results tables is one method, level, benchmark version, eval seeds and weights over
 every task. When its tasks or its eval seeds were evaluated in separate runs (the sweeps on one day,
@@ -9,6 +10,10 @@ the pick-place tasks on another; seed 2 after seeds 0 and 1), this writes the JS
 experiments.report reads as one row: the (task, seed) outcomes are concatenated and the summary (per
 task, per family, overall, Wilson intervals) is recomputed from them exactly as experiments.evaluate
 computes it.
+
+An input ending in .partial is the partial file of an interrupted evaluate --resume run that will not be
+resumed (cotdiff_jax/eval/partial.py, as_evaluation): its tasks finished at every seed it ran count as an
+evaluation of them, and one such file alone is enough.
 
 Refused, with the differing field named: inputs that differ in anything that changes what a success
 means (see MUST_MATCH; the weights are compared by their release sha256 and step), that share a
@@ -166,23 +171,33 @@ def merge(docs: list[dict], names: list[str], allow=(), per_family: bool = False
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument('inputs', nargs='+', help='experiments.evaluate --json files')
+  ap.add_argument('inputs', nargs='+', help='experiments.evaluate --json files (or their .partial files)')
   ap.add_argument('--out', required=True)
   ap.add_argument('--allow', action='append', default=[], help=f'a field that may differ: {", ".join(ALLOWABLE)}')
   ap.add_argument('--seeds', default=None, help='comma list: keep only these eval seeds of every input')
   ap.add_argument('--per_family', action='store_true',
                   help='inputs may hold different weights, one set per task family (models keyed family/tree)')
   args = ap.parse_args(argv)
-  if len(args.inputs) < 2:
-    print('give at least two evaluation JSONs to merge', file=sys.stderr)
+  if len(args.inputs) < 2 and not args.inputs[0].endswith('.partial'):
+    print('give at least two evaluation JSONs to merge (or one .partial file)', file=sys.stderr)
     return 2
   if os.path.abspath(args.out) in {os.path.abspath(p) for p in args.inputs}:
     print(f'--out {args.out} is one of the inputs; write the merged row to a new file', file=sys.stderr)
     return 2
+  from cotdiff_jax.eval import partial
   docs = []
-  for p in args.inputs:
-    with open(p) as f:
-      docs.append(json.load(f))
+  try:
+    for p in args.inputs:
+      if p.endswith('.partial'):
+        docs.append(partial.as_evaluation(p))
+        if docs[-1]['pairs_dropped']:
+          print(f"{p}: pairs without every seed left out: {', '.join(docs[-1]['pairs_dropped'])}")
+      else:
+        with open(p) as f:
+          docs.append(json.load(f))
+  except (OSError, json.JSONDecodeError, ValueError) as e:
+    print(f'merge_evals: cannot read {p}: {e}', file=sys.stderr)
+    return 2
   try:
     seeds = [int(x) for x in args.seeds.split(',')] if args.seeds else None
     merged = merge(docs, args.inputs, args.allow, args.per_family, seeds)

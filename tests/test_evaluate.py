@@ -3,11 +3,13 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from cotdiff_jax import models as models_lib, planner as planner_lib
 from cotdiff_jax.eval import records, rollouts, tables
+from envs.tabletop import prompts
 from experiments.configs import eval as eval_configs
 
 
@@ -182,7 +184,7 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
   assert len(ran) == 6
 
   part = str(tmp_path / 'eval.json.partial')
-  key = {'method': 'oracle_subgoal', 'episodes_per_task_seed': 2}
+  key = {'method': 'oracle_subgoal', 'level': 'L1', 'episodes_per_task_seed': 2}
   saved = {}
 
   def stop_after_four(k, pair):
@@ -197,6 +199,15 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
                      on_pair=stop_after_four)
   done = partial.load(part, key)
   assert sorted(done) == ['rearrange/s0', 'rearrange/s1', 'rearrange/s2', 'same_shape/s0']
+  # A run that will not be resumed: its whole tasks are an evaluation of their own, and match the
+  # uninterrupted run's numbers for them.
+  from experiments import merge_evals
+  cut = partial.as_evaluation(part)
+  assert cut['tasks'] == ['rearrange'] and cut['pairs_dropped'] == ['same_shape/s0']
+  assert cut['summary']['tasks']['rearrange'] == whole['summary']['tasks']['rearrange']
+  assert cut['outcomes'] == whole['outcomes'][:3] and cut['pair_devices'] == {'machine A': 3}
+  assert merge_evals.main([part, '--out', str(tmp_path / 'cut.json')]) == 0
+  assert json.load(open(tmp_path / 'cut.json'))['summary'] == cut['summary']
   ran.clear()
   resumed = evallib.evaluate(c, models, params, tasks, evallib.settings_from_config(c), progress=False, done=done)
   assert ran == [('same_shape', 1), ('same_shape', 2)], 'only the pairs not done run again'
@@ -958,13 +969,37 @@ def test_run_batch_passes_the_context_a_plan_step_returns_to_the_next_one(setup)
 
     def plan(self, params_, states, x0, keys, context=None, avoid=None):
       seen.append(np.asarray(context).copy())
-      return dict(loop.plan(params_, states, x0, keys), context=context + 1)
+      # ... and a sub-prompt method's plan says what E was told: "put {slot t+1} into {slot 0} ."
+      sub = prompts.build('put {obj} into {base} .', 8, images=dict(obj=len(seen), base=0))
+      sub = tuple(np.broadcast_to(np.asarray(x), (2,) + np.asarray(x).shape) for x in sub)
+      return dict(loop.plan(params_, states, x0, keys), context=context + 1, subprompt=sub)
 
   out = rollouts.run_batch(Counting(), params, rollouts.eval_keys('rearrange', 'L1', 0, 0, 2),
                            record_images=False)
   assert len(seen) >= 2 and len(seen) == int(out['valid'].any(0).sum())
   for t, ctx in enumerate(seen):
     np.testing.assert_array_equal(ctx, t)
+  assert out['subprompt_tokens'].shape == out['valid'].shape + (8,)
+  assert np.all(out['subprompt_mask'].any(-1) == out['valid'])
+  out['episode_index'] = np.arange(2)
+  said = records.episode_summaries(out)[0]['subprompts']
+  assert len(said) == int(out['valid'][0].sum()) and said[0] != said[1] and 'into' in said[0]
+
+
+def test_a_memory_selector_remembers_what_it_named_only_after_a_step_that_changed_the_frame():
+  frame = np.zeros((2, 1, 4, 8, 3), np.uint8)
+  pending = np.zeros((2, 3, 2), bool)
+  pending[:, 1, 0] = pending[:, 2, 1] = True    # the last step: "put {slot 1} into {slot 2}"
+  ctx = models_lib.EpisodeContext(v0=jnp.zeros((2, 1, 1)), prompt_tokens=jnp.zeros((2, 1, 1)),
+                                  prompt_mask=jnp.ones((2, 1), bool), memory=jnp.zeros((2, 3, 2), bool),
+                                  memory_pending=jnp.asarray(pending), memory_frame=jnp.asarray(frame))
+  after = frame.copy()
+  after[1, 0, :2, :4] = 200                      # episode 1's step moved something; episode 0's stalled
+  got = np.asarray(planner_lib.carry_memory(ctx, jnp.asarray(after)).memory)
+  assert not got[0].any()
+  np.testing.assert_array_equal(got[1], pending[1])
+  np.testing.assert_array_equal(np.asarray(planner_lib.stalled(jnp.asarray(frame), jnp.asarray(after))),
+                                rollouts.stalled(frame, after))
 
 
 def test_planned_step_reads_the_row_of_the_steps_taken_and_keeps_the_last_one_after():

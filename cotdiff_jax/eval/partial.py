@@ -5,6 +5,8 @@
 
 Written after every finished (task, seed) pair, atomically; a resumed run skips the pairs it holds and
 refuses a file written with other settings, since resuming those would mix two experiments in one table.
+When the run cannot be resumed (a device call's time ran out and the machine is gone), as_evaluation
+makes the evaluation JSON of what it finished (experiments.merge_evals FILE.partial --out FILE.json).
 """
 from __future__ import annotations
 
@@ -62,3 +64,24 @@ def devices_of(pairs: dict, keys) -> dict:
     d = pairs[k].get('device', 'unrecorded')
     out[d] = out.get(d, 0) + 1
   return out
+
+
+def as_evaluation(path: str) -> dict:
+  """The experiments.evaluate JSON of the pairs a partial file holds, for a run that will not be resumed:
+  every task that has all the eval seeds of the file (the seeds any of its pairs ran; a results row is a
+  full grid), the others listed in 'pairs_dropped'. Its header is the file's key, so it carries no
+  command or commit ('from_partial' names the file): say in the results which run wrote it."""
+  from cotdiff_jax import eval as evallib
+  with open(path) as f:
+    got = json.load(f)
+  pairs = got['pairs']
+  split = [k.rpartition('/s') for k in pairs]
+  tasks = list(dict.fromkeys(t for t, _, _ in split))
+  seeds = sorted({int(x) for _, _, x in split})
+  whole = [t for t in tasks if all(evallib.pair_key(t, x) in pairs for x in seeds)]
+  if not whole:
+    raise ValueError(f'{path}: no task has all of the eval seeds {seeds} its pairs ran')
+  keys = [evallib.pair_key(t, x) for t in whole for x in seeds]
+  return {**got['key'], 'split': 'eval', 'tasks': whole, 'eval_seeds': seeds, 'from_partial': path,
+          'pairs_dropped': sorted(set(pairs) - set(keys)), 'pair_devices': devices_of(pairs, keys),
+          **evallib.combine_pairs(pairs, whole, seeds)}

@@ -64,6 +64,10 @@ def episode_summaries(arrays: dict) -> list[dict]:
         'reach_error_mean': _finite_or_none(reach.mean()) if reach.size else None,
         **({'milestones': [int(arrays['milestones'][i].max()), int(arrays['milestones_total'][i])]}
            if 'milestones' in arrays else {}),
+        **({'subprompts': [prompts.to_string(arrays['subprompt_tokens'][i, t], arrays['subprompt_img_ref'][i, t],
+                                             arrays['subprompt_mask'][i, t])
+                           for t in np.flatnonzero(arrays['valid'][i])]}
+           if 'subprompt_tokens' in arrays else {}),
     })
   return out
 

@@ -23,10 +23,8 @@ from envs import rollout
 
 SPLIT = 'eval'
 _PLAN_SALT = 0x5EED
-# A step "changed nothing" (a stall) when at most STALL_PIXELS pixels, over all views, moved by more than
-# STALL_LEVEL in some channel: a block pushed 5 mm shifts about 20 pixels at 64 x 128, settling none.
-STALL_LEVEL = 16
-STALL_PIXELS = 4
+# The stall test lives with the closed loop, which a memory selector's update needs it in (planner.stalled).
+STALL_LEVEL, STALL_PIXELS, stalled = planner_lib.STALL_LEVEL, planner_lib.STALL_PIXELS, planner_lib.stalled
 RETRY_MEMORY = 4   # tried primitives remembered per stall streak (the retry avoids all of them)
 
 
@@ -36,12 +34,6 @@ def eval_keys(task: str, level: str, seed: int, start: int, count: int):
 
 def _step_keys(keys, t):
   return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, _PLAN_SALT), t))(keys)
-
-
-def stalled(obs_before, obs_after) -> np.ndarray:
-  """bool [B]: the step left every view as it was (u8 [B, V, H, W, 3] each)."""
-  diff = np.abs(obs_after.astype(np.int16) - obs_before.astype(np.int16)).max(-1) > STALL_LEVEL
-  return diff.reshape(diff.shape[0], -1).sum(-1) <= STALL_PIXELS
 
 
 def empty_tried(b: int, memory: int = RETRY_MEMORY):
@@ -72,7 +64,7 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
   kp = env.num_pickable
   active = np.asarray(states.spec.active[:, :kp])
   obs = [np.asarray(x0)]
-  subgoals, actions, valid, clipped, refused, reach, retried = [], [], [], [], [], [], []
+  subgoals, actions, valid, clipped, refused, reach, retried, subs = [], [], [], [], [], [], [], []
   tried = empty_tried(keys.shape[0])
   positions = [np.asarray(loop.obj_pos(states))]
   reached, total = map(np.asarray, loop.milestones(states))
@@ -109,6 +101,8 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       tried = update_tried(tried, action, stalled(obs[-1], frame))
     actions.append(np.where(live[:, None], action, 0.0))
     subgoals.append(np.asarray(plan['subgoal']))
+    if 'subprompt' in plan:
+      subs.append(tuple(np.asarray(x) for x in plan['subprompt']))
     clipped.append(np.asarray(states.info['clipped']) & live)
     refused.append(np.asarray(states.info['refused']) & live)
     if bool(plan['has_target']):
@@ -142,6 +136,12 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       'milestones': np.concatenate([np.stack(milestones, 1)] + [milestones[-1][:, None]] * pad, 1),
       'milestones_total': total.astype(np.int32),
   }
+  if subs:   # the sub-prompt methods: what E was told at each step (PAD / -1 / False after the end)
+    for k, name in enumerate(('subprompt_tokens', 'subprompt_img_ref', 'subprompt_mask')):
+      x = np.stack([s[k] for s in subs], 1)
+      x = np.where(out['valid'][:, :n, None], x, -1 if name == 'subprompt_img_ref' else 0).astype(x.dtype)
+      out[name] = np.concatenate([x, np.full((b, pad) + x.shape[2:], -1 if name == 'subprompt_img_ref' else 0,
+                                             x.dtype)], 1)
   if 'dragged' in states.spec.goal:   # the rearrange family: how many objects the prompt asks to move
     out['num_dragged'] = np.asarray(states.spec.goal['dragged']).sum(-1).astype(np.int32)
   if record_images:

@@ -23,7 +23,8 @@ image), added to each bank token through a learned embedding. Trained on the ora
 (memory_before), carried by the closed loop from the selector's own choices.
 Memory is what the done head could not learn: at tiny and at the gpu preset it did not tell which of two
 like objects was already in the base (docs/results_cpu_tiny.md, session 51), which a receding-horizon
-loop knows from its own earlier steps. Its cost: a step that failed still counts as done.
+loop knows from its own earlier steps. Its cost: a step that moved the wrong object still counts as done
+(the loop forgets only a choice whose step changed nothing, planner.carry_memory).
 The done head is supervised progress: at tiny scale the pointer, shown the frames, still did not tell
 which of two equally worded objects was already in the base (docs/training.md, session 50); its target
 comes from the rollouts' moved masks, so it costs no labels. Its probability also enters the pointer,
