@@ -8,13 +8,15 @@
 #     set target, 3000 steps at batch 64) with memory in place of the frame tokens and the done head.
 #  3. the closed loop --method select_subprompt on the reasoning family, F = releases/gpu_h100/policy.
 #  4. selector_accuracy (eval split, seed 7) with what time is left.
-# usage: COTDIFF_GIT_COMMIT=<sha> [STEPS=3000] bash docs/results_data/h100_2026-12-25_s52/call.sh SECONDS
+# usage: COTDIFF_GIT_COMMIT=<sha> [STEPS=3000 SEL_TASKS="('rearrange',...)" EVAL_TASKS=all] bash docs/results_data/h100_2026-12-25_s52/call.sh SECONDS
+#   SEL_TASKS: the selector's training tasks (default the four reasoning ones, as ran in session 52);
+#   EVAL_TASKS: evaluate's --task for phases 3-4 (default those four).
 CALL=${1:-580}; T0=$(date +%s); source experiments/device/setup.sh
 left() { echo $(( CALL - ($(date +%s) - T0) )); }
 SUB=runs/gpu_subprompt_release; SEL=runs/gpu_select_mem_release; N=${STEPS:-3000}
 B="--config.model.abstract.spatial=True --config.model.unet.scene_concat=True \
   --config.model.unet.start_concat=True --config.model.unet.start_concat_words=('restore',)"
-RSN=same_shape,pick_in_order_then_restore,same_texture,manipulate_old_neighbor
+RSN=${EVAL_TASKS:-same_shape,pick_in_order_then_restore,same_texture,manipulate_old_neighbor}
 if [ ! -d $SUB/susie_subprompt ]; then
   PACK_CACHE=0 NAME=gpu_subprompt STEPS=susie_subprompt=2000 EXTRA="$B --stages susie_subprompt \
     --config.init_from=releases/gpu_h100/diffusion --config.data.seed=4 --config.init_from_other_variant=True" \
@@ -27,7 +29,7 @@ fi
 if [ -d $SUB/susie_subprompt ] && [ ! -d $SEL/select ] && [ $(left) -gt 200 ]; then
   PACK_CACHE=0 NAME=gpu_select_mem STEPS=select=$N EXPORT=$SEL EXTRA="$B --stages select \
     --config.init_from=$SUB/susie_subprompt --config.data.seed=5 \
-    --config.data.tasks=('same_shape','pick_in_order_then_restore','same_texture','manipulate_old_neighbor') \
+    --config.data.tasks=${SEL_TASKS:-('same_shape','pick_in_order_then_restore','same_texture','manipulate_old_neighbor')} \
     --config.data.refresh_every=$N --config.data.shuffled_ties=True --config.select.target=any_order \
     --config.model.selector.memory=True" \
     bash experiments/device/gpu_train.sh $(( $(left) - 10 )) > $OUT/select.txt 2>&1
