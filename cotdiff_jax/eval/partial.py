@@ -75,9 +75,9 @@ def as_evaluation(path: str) -> dict:
   with open(path) as f:
     got = json.load(f)
   pairs = got['pairs']
-  split = [k.rpartition('/s') for k in pairs]
-  tasks = list(dict.fromkeys(t for t, _, _ in split))
-  seeds = sorted({int(x) for _, _, x in split})
+  outcomes = [p['outcome'] for p in pairs.values()]
+  tasks = list(dict.fromkeys(o['task'] for o in outcomes))
+  seeds = sorted({int(o['seed']) for o in outcomes})
   whole = [t for t in tasks if all(evallib.pair_key(t, x) in pairs for x in seeds)]
   if not whole:
     raise ValueError(f'{path}: no task has all of the eval seeds {seeds} its pairs ran')

@@ -137,11 +137,10 @@ def run_batch(loop: planner_lib.ClosedLoop, params, keys, record_images: bool = 
       'milestones_total': total.astype(np.int32),
   }
   if subs:   # the sub-prompt methods: what E was told at each step (PAD / -1 / False after the end)
-    for k, name in enumerate(('subprompt_tokens', 'subprompt_img_ref', 'subprompt_mask')):
+    for k, (name, fill) in enumerate((('subprompt_tokens', 0), ('subprompt_img_ref', -1), ('subprompt_mask', 0))):
       x = np.stack([s[k] for s in subs], 1)
-      x = np.where(out['valid'][:, :n, None], x, -1 if name == 'subprompt_img_ref' else 0).astype(x.dtype)
-      out[name] = np.concatenate([x, np.full((b, pad) + x.shape[2:], -1 if name == 'subprompt_img_ref' else 0,
-                                             x.dtype)], 1)
+      x = np.where(out['valid'][:, :n, None], x, fill).astype(x.dtype)
+      out[name] = np.concatenate([x, np.full((b, pad) + x.shape[2:], fill, x.dtype)], 1)
   if 'dragged' in states.spec.goal:   # the rearrange family: how many objects the prompt asks to move
     out['num_dragged'] = np.asarray(states.spec.goal['dragged']).sum(-1).astype(np.int32)
   if record_images:

@@ -193,12 +193,9 @@ def subprompt_slots(tokens, img_ref, mask, kb: int):
   """bool [..., kb, 2]: the bank slots a sub-prompt names (tokens / img_ref / mask [..., Ls]): channel 0 the
   object to move (its first image token), channel 1 any of its other images (a base, a destination)."""
   is_ref = mask & (tokens == IMG)
-  slots = jnp.arange(kb)
-  obj = first_image_slot(tokens, img_ref, mask)[..., None] == slots
-  first = jnp.arange(tokens.shape[-1]) == jnp.argmax(is_ref, -1)[..., None]
-  other = is_ref & ~first
-  named = jnp.any(other[..., None] & (img_ref[..., None] == slots), -2)
-  return jnp.stack([obj, named], -1)
+  first = is_ref & (jnp.arange(tokens.shape[-1]) == jnp.argmax(is_ref, -1)[..., None])
+  names = img_ref[..., None] == jnp.arange(kb)                              # [..., Ls, kb]
+  return jnp.stack([jnp.any(first[..., None] & names, -2), jnp.any((is_ref & ~first)[..., None] & names, -2)], -1)
 
 
 def memory_before(tokens, img_ref, mask, valid, step, kb: int):
