@@ -60,6 +60,10 @@ def main(argv):
   if _RESUME.value and (_SWEEP.value or not _JSON.value):
     raise app.UsageError('--resume continues a plain evaluation from <json>.partial: it needs --json and '
                          'no --sweep')
+  if _RESUME.value and partial.finished_without_partial(_JSON.value):
+    raise app.UsageError(f'--resume: {_JSON.value} is a finished evaluation (no {partial.partial_path(_JSON.value)} '
+                         'to continue); evaluate the other pairs into another --json and join them with '
+                         'experiments.merge_evals, or drop --resume to run it all again')
   from cotdiff_jax import planner as planner_lib
   needed = planner_lib.NEEDS[c.method]
   models, params, prov = evallib.load_everything(c, needed)

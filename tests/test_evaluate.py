@@ -1042,3 +1042,17 @@ def test_subprompts_decomposed_in_advance_follow_the_plan_not_the_state(setup):
   assert same(ahead.step_subprompt(after_idle, planned), second)
   with pytest.raises(ValueError, match='decomposed at reset'):
     ahead.step_subprompt(states)
+
+
+def test_resume_over_a_finished_evaluation_is_told_apart(tmp_path):
+  """A finished run removes its partial file: --resume then has nothing to continue, and evaluate
+  refuses instead of running every pair again over the finished JSON."""
+  from cotdiff_jax.eval import partial
+  out = str(tmp_path / 'eval.json')
+  assert not partial.finished_without_partial(out)           # nothing yet: a fresh run
+  open(partial.partial_path(out), 'w').write('{}')
+  assert not partial.finished_without_partial(out)           # cut off before it wrote the JSON
+  open(out, 'w').write('{}')
+  assert not partial.finished_without_partial(out)           # an older JSON beside a run in progress
+  os.remove(partial.partial_path(out))
+  assert partial.finished_without_partial(out)

@@ -509,3 +509,51 @@ def test_cudnn_attention_is_refused_off_the_gpu_before_any_work(tmp_path):
   with pytest.raises(ValueError, match=r"unet.attn_impl='cudnn'.*attn_impl=xla"):
     loop.run_stage(c, 'diffusion')
   assert not os.path.exists(tmp_path / 'run')
+
+
+def test_chain_cache_reads_back_what_it_wrote_and_skips_unfinished_writes(tmp_path):
+  """load_or_make_chains makes once, then reads the same arrays and dtypes; a temporary file left by an
+  interrupted write is never taken for the chains."""
+  calls = []
+
+  def make():
+    calls.append(1)
+    return {'frames': jnp.arange(24, dtype=jnp.uint8).reshape(2, 3, 4), 'ok': jnp.array([True, False])}
+
+  path = str(tmp_path / 'c' / 'rearrange_r0_k.npz')
+  os.makedirs(tmp_path / 'c')
+  open(path + '.tmp123', 'wb').write(b'half')      # what a killed writer leaves
+  first, hit1 = source.load_or_make_chains(path, make)
+  again, hit2 = source.load_or_make_chains(path, make)
+  assert (hit1, hit2, len(calls)) == (False, True, 1)
+  for k in first:
+    assert again[k].dtype == first[k].dtype
+    np.testing.assert_array_equal(again[k], first[k])
+
+
+def test_on_device_source_reads_its_cached_rollouts_and_only_its_own(tmp_path, monkeypatch):
+  """A second source with the same episodes reads the first one's rollouts without compiling any;
+  another seed or tie rule makes its own (the cache key holds both)."""
+  from envs import rollout
+  c = tiny()
+  compiled = []
+
+  def fake_compile(runs, keys):
+    compiled.extend(runs)
+    return {t: (lambda placed, t=t: {'n': jnp.arange(3) + len(t)}) for t in runs}
+
+  monkeypatch.setattr(rollout, 'compile_in_parallel', fake_compile)
+  make = lambda **kw: source.OnDeviceSource(c.env, ('rearrange', 'same_shape'), 'L1', episodes=2, refresh_every=0,
+                                            batch_size=4, cache_dir=str(tmp_path), **kw)
+  a = make(seed=0).task_chains(0)
+  assert compiled == ['rearrange', 'same_shape']
+  b_src = make(seed=0)
+  b = b_src.task_chains(0)
+  assert compiled == ['rearrange', 'same_shape'] and b_src.loaded[0] == ['rearrange', 'same_shape']
+  np.testing.assert_array_equal(b['same_shape']['n'], a['same_shape']['n'])
+  other = make(seed=1)
+  assert other.cache_path('rearrange', 0) != b_src.cache_path('rearrange', 0)
+  assert make(seed=0, shuffled_ties=True).cache_path('rearrange', 0) != b_src.cache_path('rearrange', 0)
+  assert b_src.cache_path('rearrange', 1) != b_src.cache_path('rearrange', 0)
+  other.task_chains(0)
+  assert compiled[2:] == ['rearrange', 'same_shape'] and other.loaded[0] == []

@@ -18,6 +18,12 @@ def partial_path(json_path: str) -> str:
   return json_path + '.partial'
 
 
+def finished_without_partial(json_path: str) -> bool:
+  """Whether json_path is a finished evaluation with nothing to resume: a finished run removes its
+  partial file, so --resume over it would run every pair again and overwrite it."""
+  return os.path.exists(json_path) and not os.path.exists(partial_path(json_path))
+
+
 def run_key(base: dict, planner: dict) -> dict:
   """What a partial file must share with this run to be resumed: the same episodes from the same models.
   base: experiments.evaluate's output header; planner: the resolved planner settings."""

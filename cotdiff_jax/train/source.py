@@ -6,6 +6,9 @@ So a resumed run sees exactly the batches an uninterrupted one would have seen.
 
   OnDeviceSource    regenerates oracle episodes on device from seeds: refresh r of task T uses
                     episode indices [r*E, (r+1)*E) of (T, level, 'train', seed) (envs.rollout).
+                    With a cache dir (the config's chain_cache) each (task, refresh) is kept there once made,
+                    so that a run resumed on the same machine, or one made ready by
+                    experiments.cache_chains, reads it instead of rolling it out again.
   DatasetSource     chains read once from experiments.generate_data dirs (refused unless train split
                     and the run's env config).
   SyntheticSource   moving coloured squares in the chain format: tests, and machines where the
@@ -14,12 +17,59 @@ So a resumed run sees exactly the batches an uninterrupted one would have seen.
 from __future__ import annotations
 
 import functools
+import glob
+import hashlib
+import json
+import os
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from cotdiff_jax import data as datalib
 from envs.tabletop import assets
+
+CACHE_FORMAT = 1
+
+
+@functools.lru_cache(maxsize=None)
+def envs_source_digest() -> str:
+  """sha256 of the envs package's Python sources: a cached rollout made by other physics, oracle or
+  rendering code is never read back (the benchmark version alone is not bumped for every fix). Read
+  once per process: the code a process runs is the code it imported."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(assets.__file__)))
+  h = hashlib.sha256()
+  for path in sorted(glob.glob(os.path.join(root, '**', '*.py'), recursive=True)):
+    h.update(os.path.relpath(path, root).encode())
+    with open(path, 'rb') as f:
+      h.update(f.read())
+  return h.hexdigest()
+
+
+def chain_cache_key(env_config: dict, task: str, level: str, seed: int, start: int, count: int,
+                    shuffled_ties: bool) -> str:
+  """What one cached rollout depends on: the env config, the episodes' ids, the oracle's tie rule,
+  the envs code and the backend (rollouts on GPU and CPU differ in float rounding)."""
+  blob = json.dumps(dict(format=CACHE_FORMAT, env=env_config, task=task, level=level, split='train', seed=seed,
+                         start=start, count=count, shuffled_ties=bool(shuffled_ties),
+                         envs=envs_source_digest(), backend=jax.default_backend()),
+                    sort_keys=True, default=str)
+  return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def load_or_make_chains(path: str, make) -> tuple[dict, bool]:
+  """(chains, loaded): the chains saved at path, else make() saved there. Written to a temporary file
+  and renamed, so an interrupted write never leaves a file that a later run would read."""
+  if os.path.exists(path):
+    with np.load(path) as z:
+      return {k: jnp.asarray(z[k]) for k in z.files}, True
+  chains = make()
+  os.makedirs(os.path.dirname(path) or '.', exist_ok=True)
+  tmp = f'{path}.tmp{os.getpid()}'
+  with open(tmp, 'wb') as f:
+    np.savez(f, **jax.device_get(chains))
+  os.replace(tmp, path)
+  return chains, False
 
 
 class _Source:
@@ -52,13 +102,16 @@ class _Source:
 
 class OnDeviceSource(_Source):
   def __init__(self, env_config, tasks, level: str, episodes: int, refresh_every: int, seed: int,
-               batch_size: int, shuffled_ties: bool = False):
+               batch_size: int, shuffled_ties: bool = False, cache_dir: str = ''):
     super().__init__(batch_size, seed)
     from envs import rollout
+    from envs.tabletop import config as envcfg
     from envs.tabletop import env as envlib
     self.tasks, self.level, self.episodes, self.refresh_every = tuple(tasks), level, episodes, refresh_every
+    self.shuffled_ties, self.cache_dir = bool(shuffled_ties), cache_dir
     self._rollout = rollout
-    self._fns, self._exe = {}, None
+    self._fns, self._exe, self._env_dicts = {}, {}, {}
+    self.loaded: dict[int, list[str]] = {}   # per refresh: the tasks read from the cache
     self.pushes = []   # per task: its primitive is a push (the batches' `push`)
     self.order_free = []   # per task: its order is free (the batches' `sub_allowed`)
     self.oracle_stats: dict[int, dict] = {}
@@ -66,22 +119,45 @@ class OnDeviceSource(_Source):
       cfg = env_config.copy_and_resolve_references()
       cfg.task, cfg.level = t, level
       env = envlib.make_env(t, level, cfg)
+      self._env_dicts[t] = envcfg.env_config_dict(cfg)
       self._fns[t] = rollout.make_rollout_fn(env, shuffled_ties=shuffled_ties)
       self.pushes.append(env.task.primitive == 'push')
       self.order_free.append(env.task.order_free)
 
   def _executables(self, keys: dict) -> dict:
-    """One compiled rollout per task, compiled in parallel threads on first use (every refresh has
-    the same shapes, so later refreshes reuse them)."""
-    if self._exe is None:
-      self._exe = self._rollout.compile_in_parallel(self._fns, keys)
+    """One compiled rollout per task of keys, compiled in parallel threads on first use (every refresh
+    has the same shapes, so later refreshes reuse them)."""
+    todo = [t for t in keys if t not in self._exe]
+    if todo:
+      self._exe.update(self._rollout.compile_in_parallel({t: self._fns[t] for t in todo},
+                                                         {t: keys[t] for t in todo}))
     return self._exe
 
-  def chains(self, refresh: int) -> dict:
+  def cache_path(self, task: str, refresh: int) -> str:
+    key = chain_cache_key(self._env_dicts[task], task, self.level, self.seed, refresh * self.episodes,
+                          self.episodes, self.shuffled_ties)
+    return os.path.join(self.cache_dir, f'{task}_r{refresh}_{key}.npz')
+
+  def task_chains(self, refresh: int) -> dict:
+    """{task: its rollout chains of this refresh}, from the cache where they are there."""
     keys = {t: self._rollout.episode_keys(t, self.level, 'train', self.seed, refresh * self.episodes,
                                           self.episodes) for t in self.tasks}
-    exe = self._executables(keys)
-    parts = [exe[t](self._fns[t].place(keys[t])) for t in self.tasks]
+    paths = {t: self.cache_path(t, refresh) for t in self.tasks} if self.cache_dir else {}
+    exe = self._executables({t: keys[t] for t in self.tasks if not os.path.exists(paths.get(t, ''))})
+    roll = lambda t: exe[t](self._fns[t].place(keys[t]))
+    if not self.cache_dir:
+      return {t: roll(t) for t in self.tasks}
+    out, loaded = {}, []
+    for t in self.tasks:
+      out[t], hit = load_or_make_chains(paths[t], lambda t=t: roll(t))
+      if hit:
+        loaded.append(t)
+    self.loaded[refresh] = loaded
+    return out
+
+  def chains(self, refresh: int) -> dict:
+    per_task = self.task_chains(refresh)
+    parts = [per_task[t] for t in self.tasks]
     # Oracle outcomes of every episode generated, per refresh (a resumed run overwrites, not adds).
     self.oracle_stats[refresh] = {t: self._rollout.oracle_stats(p) for t, p in zip(self.tasks, parts)}
     out = datalib.concat_chains(parts, self.pushes, self.order_free)
@@ -210,4 +286,4 @@ def make_source(c, batch_size: int) -> _Source:
   if kind == 'synthetic':
     return SyntheticSource(c.env, d.episodes_per_refresh, d.refresh_every, d.seed, batch_size)
   return OnDeviceSource(c.env, d.tasks, d.level, d.episodes_per_refresh, d.refresh_every, d.seed,
-                        batch_size, bool(d.get('shuffled_ties', False)))
+                        batch_size, bool(d.get('shuffled_ties', False)), str(c.get('chain_cache', '')))

@@ -58,6 +58,11 @@ def get_config(preset: str = 'tiny') -> ml_collections.ConfigDict:
   c.data.refresh_every = 200        # steps between refreshes (0 = never refresh)
   c.data.seed = 0
   c.data.shuffled_ties = False      # on-device episodes: the oracle's ties shuffled (configs/data.py says why)
+  # A folder where each (task, refresh) of on-device episodes is kept once rolled out and read back
+  # by later runs ('' = off): a resumed call on a warm machine skips the rollouts, and
+  # experiments.cache_chains can make them beforehand. Where data is kept, not what it is, so it sits
+  # outside c.data (which a resumed run must match).
+  c.chain_cache = ''
 
   c.steps = 300
   c.per_device_batch = 16
@@ -250,6 +255,8 @@ def validate(c, stage: str | None = None) -> None:
     bad('data.refresh_every', d.refresh_every, '>= 0 (0 = never refresh)')
   if not isinstance(d.get('shuffled_ties', False), bool):
     bad('data.shuffled_ties', d.shuffled_ties, 'True or False (on-device episodes only)')
+  if not isinstance(c.get('chain_cache', ''), str):
+    bad('chain_cache', c.chain_cache, "a folder path, or '' for none")
   if not isinstance(c.steps, int) or c.steps < 1:
     bad('steps', c.steps, 'an integer >= 1')
   if not isinstance(c.per_device_batch, int) or not 1 <= c.per_device_batch <= 4096:
