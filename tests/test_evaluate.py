@@ -685,6 +685,29 @@ def test_merge_evals_recomputes_the_row_from_outcomes_and_refuses_what_is_not_on
   assert _json.loads(out.read_text())['summary']['families']['overall']['episodes'] == 60
 
 
+def test_a_partial_file_of_a_run_with_a_decoding_rule_off_merges_with_a_finished_run_of_it(tmp_path):
+  """run_key leaves a decoding setting out when it is 0; the JSON made from the partial file must still say
+  0, or merging it with a finished run of the same settings needs --allow (session 53's merges did)."""
+  from cotdiff_jax.eval import partial
+  from experiments import merge_evals
+  done = _eval_doc([_merge_outcome('rearrange', 0, 4), _merge_outcome('rearrange', 1, 5)])
+  cut = _eval_doc([_merge_outcome('same_shape', 0, 7), _merge_outcome('same_shape', 1, 8)], decode_retry=0.0)
+  base = {**cut, 'batch': 10}
+  key = partial.run_key(base, base['planner'])
+  assert 'decode_push_travel' not in key and 'decode_retry' not in key and key['decode_separation'] == 0.03
+  part = str(tmp_path / 'cut.json.partial')
+  partial.save(part, key, {f'same_shape/s{o["seed"]}': {'outcome': o, 'failures': {'step_limit': 1},
+                                                         'timing': {'episodes_per_second': 1.0,
+                                                                    'plan_step_seconds_mean': 0.1}}
+                           for o in cut['outcomes']})
+  got = partial.as_evaluation(part)
+  assert (got['decode_push_travel'], got['decode_retry'], got['decode_separation']) == (0.0, 0.0, 0.03)
+  with pytest.raises(ValueError, match='decode_retry'):   # a real difference is still refused
+    merge_evals.merge([done, got], ['done.json', part])
+  row = merge_evals.merge([{**done, 'decode_retry': 0.0}, got], ['done.json', part])
+  assert row['summary']['families']['overall']['episodes'] == 40
+
+
 def test_report_keeps_rows_of_two_benchmark_versions_apart(tmp_path):
   import json as _json
   from experiments import report

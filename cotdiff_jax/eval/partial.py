@@ -35,12 +35,14 @@ def run_key(base: dict, planner: dict) -> dict:
          'episodes_per_task_seed': base['episodes_per_task_seed'], 'batch': base['batch'],
          'views': base['views'], 'compute_dtype': base['compute_dtype'], 'models': models, 'planner': planner,
          'benchmark_version': base.get('benchmark_version')}
-  if base.get('decode_separation'):   # absent when off, so that files written before it still resume
-    key['decode_separation'] = base['decode_separation']
-  for k in ('decode_retry', 'decode_push_travel'):   # likewise
+  for k in DECODING_OFF_WHEN_ABSENT:   # absent when off, so that files written before each existed still resume
     if base.get(k):
       key[k] = base[k]
   return json.loads(json.dumps(key, default=float))
+
+
+# Decoding settings (m) that run_key leaves out when 0, which is also what a run did before each existed.
+DECODING_OFF_WHEN_ABSENT = ('decode_separation', 'decode_retry', 'decode_push_travel')
 
 
 def save(path: str, key: dict, pairs: dict) -> None:
@@ -88,6 +90,8 @@ def as_evaluation(path: str) -> dict:
   if not whole:
     raise ValueError(f'{path}: no task has all of the eval seeds {seeds} its pairs ran')
   keys = [evallib.pair_key(t, x) for t in whole for x in seeds]
-  return {**got['key'], 'split': 'eval', 'tasks': whole, 'eval_seeds': seeds, 'from_partial': path,
+  # A setting left out of the key was 0: say so, as a finished run's JSON does, so that the two merge.
+  off = {k: 0.0 for k in DECODING_OFF_WHEN_ABSENT if k not in got['key']}
+  return {**off, **got['key'], 'split': 'eval', 'tasks': whole, 'eval_seeds': seeds, 'from_partial': path,
           'pairs_dropped': sorted(set(pairs) - set(keys)), 'pair_devices': devices_of(pairs, keys),
           **evallib.combine_pairs(pairs, whole, seeds)}
