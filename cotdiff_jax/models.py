@@ -135,7 +135,8 @@ class Planner(nn.Module):
     depth = model_option(c, 'selector.depth')
     self.selector = (selector_lib.StepSelector(model_option(c, 'selector.length'), c.vocab_size, depth, c.heads,
                                                dt, bool(model_option(c, 'selector.done_head')),
-                                               bool(model_option(c, 'selector.memory')))
+                                               bool(model_option(c, 'selector.memory')),
+                                               bool(model_option(c, 'selector.copy_pointer')))
                      if depth else None)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -161,19 +162,20 @@ class Planner(nn.Module):
     return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
 
   def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None,
-             frames=None, memory=None):
+             frames=None, memory=None, prompt_ref=None):
     """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
     a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
     module too, which a sub-prompt planner's E never reads. bank: bank_tokens(bank_images) when the
     caller has them (an episode's context), else computed here. frames: (V(x_0), V(x_i)) where the
-    model config's selector.frame_tokens is on. memory: bool [B, Kb, 2] where selector.memory is on."""
+    model config's selector.frame_tokens is on. memory: bool [B, Kb, 2] where selector.memory is on.
+    prompt_ref: the prompt's img_ref [B, L] where selector.copy_pointer is on."""
     if self.selector is None:
       raise ValueError('this planner has no step selector (model config selector.depth=0)')
     sg = jax.lax.stop_gradient
     z = z_align if through_align else sg(z_align)
     bank = self.bank_tokens(bank_images) if bank is None else bank
     frames = None if frames is None else tuple(sg(f) for f in frames)
-    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames, memory)
+    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames, memory, prompt_ref)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -205,7 +207,7 @@ class Planner(nn.Module):
                 else None)
       memory = (jnp.zeros(bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
                 else None)
-      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory)
+      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory, prompt_ref=img_ref)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -361,7 +363,9 @@ class Models:
       v0 = (self._apply(params, x0, method=Planner.vision_tokens) if context is None else context.v0)
       frames = (v0, self._apply(params, xi, method=Planner.vision_tokens))
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, bank, frames, memory, method=Planner.select)
+                       prompt.bank_mask, through_align, bank, frames, memory,
+                       prompt.img_ref if model_option(self.cfg, 'selector.copy_pointer') else None,
+                       method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
     """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""
@@ -443,7 +447,7 @@ ABSENT_MEANS = {
     'prompt.image_grid': [], 'policy.heatmap_width': 0,
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8, 'selector.frame_tokens': False,
-    'selector.done_head': False, 'selector.memory': False,
+    'selector.done_head': False, 'selector.memory': False, 'selector.copy_pointer': False,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 # Sections added to the model config whole: a config saved before one existed gets it, with what each of
 # its keys' absence means (the others are filled only inside the sections a config already has).

@@ -158,6 +158,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   c.model.selector.frame_tokens = True
   c.model.selector.done_head = True   # and says which objects are done (test_the_done_loss_...)
   c.model.selector.memory = True      # and reads the batch's sub_memory (test_memory_...)
+  c.model.selector.copy_pointer = True   # and may copy the prompt's images (test_a_copy_pointer_...)
   with pytest.raises(ValueError, match='init_from'):
     T.validate(c, 'select')
   c.init_from = str(tmp_path / 'rel')
@@ -304,7 +305,75 @@ def test_a_config_saved_before_the_selector_reads_as_one_without_it():
   old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
   filled = models_lib.fill_absent(old)
   assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False, 'done_head': False,
-                                'memory': False}
+                                'memory': False, 'copy_pointer': False}
   assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
   assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
   assert models_lib.model_option(old, 'selector.depth') == 0
+
+
+def _copy_reference(ref, copy, prompt_ref, prompt_mask, bank_mask, gate):
+  """mix_copy_pointer written out with loops and floats, for one batch row at a time."""
+  b, ls, kb = ref.shape
+  out = np.zeros((b, ls, kb))
+  for i in range(b):
+    valid = [j for j in range(prompt_ref.shape[1])
+             if prompt_mask[i, j] and prompt_ref[i, j] >= 0 and bank_mask[i, prompt_ref[i, j]]]
+    for l in range(ls):
+      p_ptr = np.where(bank_mask[i], np.exp(ref[i, l] - ref[i, l][bank_mask[i]].max()), 0.0)
+      p_ptr /= p_ptr.sum()
+      if not valid:
+        p = p_ptr
+      else:
+        w = np.exp(copy[i, l, valid] - copy[i, l, valid].max())
+        p_copy = np.zeros(kb)
+        for j, wj in zip(valid, w / w.sum()):
+          p_copy[prompt_ref[i, j]] += wj
+        g = 1.0 / (1.0 + np.exp(-gate[i, l]))
+        p = g * p_copy + (1 - g) * p_ptr
+      out[i, l] = np.log(np.maximum(p, 1e-300))
+  return out
+
+
+def test_the_copy_pointer_mixes_prompt_images_by_their_bank_slots_as_a_loop_does():
+  rng = np.random.default_rng(0)
+  b, ls, lp, kb = 3, 4, 6, 5
+  ref, copy, gate = rng.normal(size=(b, ls, kb)), rng.normal(size=(b, ls, lp)), rng.normal(size=(b, ls))
+  # Row 0: two positions show slot 2 (their mass adds up), one shows slot 4; row 1: an image whose slot
+  # holds no image (bank_mask False) and a padded one, which cannot be copied; row 2: no image at all.
+  prompt_ref = np.array([[-1, 2, -1, 2, 4, -1], [1, -1, 3, -1, 2, -1], [-1] * 6])
+  prompt_mask = np.array([[1, 1, 1, 1, 1, 0], [1, 1, 1, 1, 0, 0], [1] * 6], bool)
+  bank_mask = np.array([[1, 1, 1, 1, 1], [1, 1, 1, 0, 1], [1, 1, 1, 1, 0]], bool)
+  got = np.asarray(selector.mix_copy_pointer(*(jnp.asarray(a) for a in (ref, copy, prompt_ref, prompt_mask,
+                                                                          bank_mask, gate))))
+  want = _copy_reference(ref, copy, prompt_ref, prompt_mask, bank_mask, gate)
+  use = np.broadcast_to(bank_mask[:, None, :], got.shape)
+  np.testing.assert_allclose(got[use], want[use], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.exp(got).sum(-1), 1.0, atol=1e-5)   # a distribution over the bank's slots
+
+
+def test_a_copy_pointer_selector_names_the_prompt_image_its_gate_and_attention_choose():
+  sel = selector.StepSelector(8, 40, 1, 2, copy_pointer=True)
+  b, d, kb = 2, 16, 6
+  k = jax.random.split(jax.random.key(0), 3)
+  z, p, bank = (jax.random.normal(k[0], (b, 4, d)), jax.random.normal(k[1], (b, 5, d)),
+                jax.random.normal(k[2], (b, kb, d)))
+  args = (z, p, jnp.ones((b, 5), bool), bank, jnp.ones((b, kb), bool))
+  with pytest.raises(ValueError, match='copies prompt images'):
+    sel.init(jax.random.key(1), *args)
+  prompt_ref = jnp.array([[-1, 3, -1, 5, -1], [4, -1, -1, -1, 2]])
+  variables = sel.init(jax.random.key(1), *args, prompt_ref=prompt_ref)
+  assert set(variables['params']) - set(selector.StepSelector(8, 40, 1, 2).init(
+      jax.random.key(1), *args)['params']) == {'copy_query', 'copy_key', 'copy_gate'}
+  # Gate open: every position names a slot that one of the prompt's images shows, whatever the pointer
+  # says. Gate shut: the pointer alone, as a selector without the copy (same parameters otherwise).
+  def with_gate(bias):
+    params = dict(variables['params'], copy_gate={**variables['params']['copy_gate'],
+                                                  'bias': jnp.full((1,), bias)})
+    return np.asarray(sel.apply({'params': params}, *args, prompt_ref=prompt_ref)['ref'])
+  opened, shut = with_gate(50.0), with_gate(-50.0)
+  assert set(np.unique(opened.argmax(-1)[0])) <= {3, 5} and set(np.unique(opened.argmax(-1)[1])) <= {2, 4}
+  plain = {k: v for k, v in variables['params'].items() if not k.startswith('copy_')}
+  pointer = selector.StepSelector(8, 40, 1, 2).apply({'params': plain}, *args)['ref']
+  np.testing.assert_allclose(shut, np.asarray(jax.nn.log_softmax(pointer, -1)), atol=1e-4)
+  for got in (opened, shut):
+    np.testing.assert_allclose(np.exp(got).sum(-1), 1.0, atol=1e-4)

@@ -21,6 +21,14 @@ With memory (model config selector.memory) the head also takes `memory` bool [B,
 the episode's earlier sub-prompts named (subprompt_slots: channel 0 as the object to move, 1 as any other
 image), added to each bank token through a learned embedding. Trained on the oracle's earlier sub-prompts
 (memory_before), carried by the closed loop from the selector's own choices.
+With copy_pointer (model config selector.copy_pointer) the bank-slot logits are a learned mixture, per
+sub-prompt position, of the pointer over the bank tokens and a copy of one of the prompt's own image
+tokens, mapped to the bank slot it shows by the prompt's img_ref (`prompt_ref` i32 [B, L], -1 at words;
+the first L of the L' encoded positions are the prompt's own). Why: most sub-prompts name an object the
+prompt shows, and the prompt already says which bank slot that image is; matching its pooled token
+against every bank token through the fusion layers is lossy where objects look alike (the 8-task gpu
+selector names manipulate_old_neighbor's first object, the prompt's first image, in 0.50 of oracle
+steps, docs/training.md, session 53). 'ref' is then a log-probability over the slots.
 Memory is what the done head could not learn: at tiny and at the gpu preset it did not tell which of two
 like objects was already in the base (docs/results_cpu_tiny.md, session 51), which a receding-horizon
 loop knows from its own earlier steps. Its cost: a step that moved the wrong object still counts as done
@@ -58,9 +66,10 @@ class StepSelector(nn.Module):
   dtype: jnp.dtype = jnp.float32
   done_head: bool = False
   memory: bool = False
+  copy_pointer: bool = False
 
   @nn.compact
-  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None, memory=None):
+  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None, memory=None, prompt_ref=None):
     b, na, d = z_align.shape
     chex.assert_shape(prompt, (b, None, d))
     chex.assert_shape(bank, (b, None, d))
@@ -108,8 +117,49 @@ class StepSelector(nn.Module):
       # done head stays what its labels say.
       weight = nn.Dense(1, dtype=dt, name='done_weight', kernel_init=nn.initializers.zeros)(qo)
       ref = ref + weight.astype(jnp.float32) * jax.nn.sigmoid(jax.lax.stop_gradient(out['done']))[:, None, :]
+    if self.copy_pointer:
+      if prompt_ref is None:
+        raise ValueError('this step selector copies prompt images (model config selector.copy_pointer): '
+                         "pass the prompt's img_ref as prompt_ref")
+      chex.assert_shape(prompt_ref, (b, None))
+      po = x[:, self.length + na:self.length + na + prompt_ref.shape[1]]
+      ref = mix_copy_pointer(ref, copy_logits(qo, po, d, dt), prompt_ref, prompt_mask[:, :prompt_ref.shape[1]],
+                             bank_mask, nn.Dense(1, dtype=dt, name='copy_gate')(qo)[..., 0].astype(jnp.float32))
     out['ref'] = jnp.where(bank_mask[:, None, :], ref, NEG)
     return out
+
+
+def copy_logits(queries, prompt_out, d: int, dtype):
+  """f32 [B, Ls, L]: each sub-prompt position's attention logits over the prompt's positions. Called inside
+  StepSelector's compact scope, so its two Dense layers are the selector's ('copy_query', 'copy_key')."""
+  q = nn.Dense(d, dtype=dtype, name='copy_query')(queries)
+  k = nn.Dense(d, dtype=dtype, name='copy_key')(prompt_out)
+  return jnp.einsum('bld,bjd->blj', q, k).astype(jnp.float32) / jnp.sqrt(float(d))
+
+
+def slot_log_probs_from_prompt(copy, prompt_ref, prompt_mask, bank_mask):
+  """f32 [B, Ls, Kb]: log p(slot) of copying a prompt image (copy f32 [B, Ls, L] logits over prompt
+  positions; prompt_ref i32 [B, L] the bank slot each position shows, -1 at words): a slot's mass is that
+  of every prompt position showing it. NEG where no valid prompt image shows the slot."""
+  kb = bank_mask.shape[1]
+  shows = ((prompt_ref[..., None] == jnp.arange(kb)) & prompt_mask[..., None]
+           & bank_mask[:, None, :])                                          # [B, L, Kb]
+  any_image = shows.any((1, 2))
+  logp = jax.nn.log_softmax(jnp.where(shows.any(-1)[:, None, :], copy, NEG), -1)   # over prompt images
+  per_slot = jax.nn.logsumexp(logp[..., None] + jnp.where(shows, 0.0, NEG)[:, None], axis=2)
+  return jnp.where(any_image[:, None, None] & shows.any(1)[:, None, :], per_slot, NEG)
+
+
+def mix_copy_pointer(ref, copy, prompt_ref, prompt_mask, bank_mask, gate):
+  """log( sigmoid(gate) p_copy + (1 - sigmoid(gate)) p_pointer ) [B, Ls, Kb]: ref the pointer's logits
+  over the bank, copy the logits over prompt positions, gate f32 [B, Ls]. A prompt without images copies
+  nothing: the pointer alone."""
+  log_pointer = jax.nn.log_softmax(jnp.where(bank_mask[:, None, :], ref, NEG), -1)
+  log_copy = slot_log_probs_from_prompt(copy, prompt_ref, prompt_mask, bank_mask)
+  has = (log_copy > 0.5 * NEG).any(-1, keepdims=True)
+  g = gate[..., None]
+  mixed = jnp.logaddexp(jax.nn.log_sigmoid(g) + log_copy, jax.nn.log_sigmoid(-g) + log_pointer)
+  return jnp.where(has, mixed, log_pointer)
 
 
 def done_loss(done_logits, done, bank_mask, balance: bool = False):
