@@ -136,7 +136,8 @@ class Planner(nn.Module):
     self.selector = (selector_lib.StepSelector(model_option(c, 'selector.length'), c.vocab_size, depth, c.heads,
                                                dt, bool(model_option(c, 'selector.done_head')),
                                                bool(model_option(c, 'selector.memory')),
-                                               bool(model_option(c, 'selector.copy_pointer')))
+                                               bool(model_option(c, 'selector.copy_pointer')),
+                                               bool(model_option(c, 'selector.locate')), (nv,) + tuple(patches))
                      if depth else None)
 
   def encode_prompt(self, tokens, img_ref, mask, bank_images, bank_mask):
@@ -162,20 +163,22 @@ class Planner(nn.Module):
     return self.image_pool(self.vision(flat)).reshape(b, kb, -1)
 
   def select(self, z_align, ptok, pmask, bank_images, bank_mask, through_align: bool = False, bank=None,
-             frames=None, memory=None, prompt_ref=None):
+             frames=None, memory=None, prompt_ref=None, locate_frames=None):
     """The step selector's logits (nn/selector.py). Its inputs are behind stop_gradient (it is a head on
     a trained S), z_align excepted when through_align: then the 'select' stage fine-tunes S's alignment
     module too, which a sub-prompt planner's E never reads. bank: bank_tokens(bank_images) when the
     caller has them (an episode's context), else computed here. frames: (V(x_0), V(x_i)) where the
     model config's selector.frame_tokens is on. memory: bool [B, Kb, 2] where selector.memory is on.
-    prompt_ref: the prompt's img_ref [B, L] where selector.copy_pointer is on."""
+    prompt_ref: the prompt's img_ref [B, L] where selector.copy_pointer is on. locate_frames: (V(x_0), V(x_i))
+    where selector.locate is on."""
     if self.selector is None:
       raise ValueError('this planner has no step selector (model config selector.depth=0)')
     sg = jax.lax.stop_gradient
     z = z_align if through_align else sg(z_align)
     bank = self.bank_tokens(bank_images) if bank is None else bank
     frames = None if frames is None else tuple(sg(f) for f in frames)
-    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames, memory, prompt_ref)
+    locate_frames = None if locate_frames is None else tuple(sg(f) for f in locate_frames)
+    return self.selector(z, sg(ptok), pmask, sg(bank), bank_mask, frames, memory, prompt_ref, locate_frames)
 
   def denoise(self, x_t, t, cond_frame, z_align, ptok, pmask, direction, drop, scene=None, start=None):
     b = x_t.shape[0]
@@ -203,11 +206,12 @@ class Planner(nn.Module):
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
     scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
     if self.selector is not None:
-      frames = ((self.vision(x0), self.vision(xi)) if model_option(self.cfg, 'selector.frame_tokens')
-                else None)
+      both = (self.vision(x0), self.vision(xi))
+      frames = both if model_option(self.cfg, 'selector.frame_tokens') else None
       memory = (jnp.zeros(bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
                 else None)
-      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory, prompt_ref=img_ref)
+      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory, prompt_ref=img_ref,
+                  locate_frames=both if model_option(self.cfg, 'selector.locate') else None)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -358,13 +362,15 @@ class Models:
                          '(selector.memory_before) or a selector_context that carries it')
     else:
       memory = None
-    frames = None
-    if model_option(self.cfg, 'selector.frame_tokens'):
+    both = None
+    if model_option(self.cfg, 'selector.frame_tokens') or model_option(self.cfg, 'selector.locate'):
       v0 = (self._apply(params, x0, method=Planner.vision_tokens) if context is None else context.v0)
-      frames = (v0, self._apply(params, xi, method=Planner.vision_tokens))
+      both = (v0, self._apply(params, xi, method=Planner.vision_tokens))
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, bank, frames, memory,
+                       prompt.bank_mask, through_align, bank,
+                       both if model_option(self.cfg, 'selector.frame_tokens') else None, memory,
                        prompt.img_ref if model_option(self.cfg, 'selector.copy_pointer') else None,
+                       both if model_option(self.cfg, 'selector.locate') else None,
                        method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
@@ -448,6 +454,7 @@ ABSENT_MEANS = {
     'policy.heatmap_dilations': list(policy.PLAIN_HEATMAP_DILATIONS), 'abstract.spatial': False,
     'abstract.width': 0, 'selector.depth': 0, 'selector.length': 8, 'selector.frame_tokens': False,
     'selector.done_head': False, 'selector.memory': False, 'selector.copy_pointer': False,
+    'selector.locate': False,
     **REFERENCE_KERNELS}   # weights saved before the fast kernels ran on these
 # Sections added to the model config whole: a config saved before one existed gets it, with what each of
 # its keys' absence means (the others are filled only inside the sections a config already has).

@@ -159,6 +159,7 @@ def test_select_stage_grows_a_selector_onto_trained_weights_and_trains_only_it(t
   c.model.selector.done_head = True   # and says which objects are done (test_the_done_loss_...)
   c.model.selector.memory = True      # and reads the batch's sub_memory (test_memory_...)
   c.model.selector.copy_pointer = True   # and may copy the prompt's images (test_a_copy_pointer_...)
+  c.model.selector.locate = True         # and finds the bank objects in x_0 and x_i (test_locate_...)
   with pytest.raises(ValueError, match='init_from'):
     T.validate(c, 'select')
   c.init_from = str(tmp_path / 'rel')
@@ -305,7 +306,7 @@ def test_a_config_saved_before_the_selector_reads_as_one_without_it():
   old = {'unet': {'base': 8}, 'prompt': {'depth': 1}}   # no selector section, no newer unet keys
   filled = models_lib.fill_absent(old)
   assert filled['selector'] == {'depth': 0, 'length': 8, 'frame_tokens': False, 'done_head': False,
-                                'memory': False, 'copy_pointer': False}
+                                'memory': False, 'copy_pointer': False, 'locate': False}
   assert filled['unet']['scene_concat'] is False and filled['unet']['base'] == 8
   assert 'policy' not in filled and 'selector' not in old   # only whole-added sections appear; no aliasing
   assert models_lib.model_option(old, 'selector.depth') == 0
@@ -377,3 +378,51 @@ def test_a_copy_pointer_selector_names_the_prompt_image_its_gate_and_attention_c
   np.testing.assert_allclose(shut, np.asarray(jax.nn.log_softmax(pointer, -1)), atol=1e-4)
   for got in (opened, shut):
     np.testing.assert_allclose(np.exp(got).sum(-1), 1.0, atol=1e-4)
+
+
+def test_soft_locations_find_the_patch_a_query_matches_in_each_view():
+  grid = (2, 3, 4)
+  nv, h, w = grid
+  d = 8
+  keys = np.zeros((1, nv * h * w, d), np.float32)
+  keys[0, 0 * h * w + 1 * w + 2, 0] = 1.0    # view 0: patch (1, 2)
+  keys[0, 1 * h * w + 2 * w + 0, 0] = 1.0    # view 1: patch (2, 0)
+  query = np.zeros((1, 2, d), np.float32)
+  query[0, 0, 0] = 200.0                     # slot 0 looks for that feature; slot 1 for nothing
+  got = np.asarray(selector.soft_locations(jnp.asarray(query), jnp.asarray(keys), grid))
+  centres = np.asarray(selector.patch_centres(h, w)).reshape(h, w, 2)
+  np.testing.assert_allclose(got[0, 0, 0, :2], centres[1, 2], atol=1e-4)
+  np.testing.assert_allclose(got[0, 0, 1, :2], centres[2, 0], atol=1e-4)
+  np.testing.assert_allclose(got[0, 0, :, 2], 1.0, atol=1e-4)              # all of the attention on it
+  np.testing.assert_allclose(got[0, 1, :, :2], 0.0, atol=1e-5)             # uniform: the grid's centre
+  np.testing.assert_allclose(got[0, 1, :, 2], 1.0 / (h * w), atol=1e-6)
+  np.testing.assert_allclose(centres[0, 0], [-1 + 1 / h, -1 + 1 / w], rtol=1e-6)
+
+
+def test_locate_starts_as_the_selector_without_it_and_then_reads_where_things_stand():
+  grid = (1, 2, 3)
+  b, d, kb = 2, 16, 5
+  k = jax.random.split(jax.random.key(0), 5)
+  z, p, bank = (jax.random.normal(k[0], (b, 4, d)), jax.random.normal(k[1], (b, 3, d)),
+                jax.random.normal(k[2], (b, kb, d)))
+  args = (z, p, jnp.ones((b, 3), bool), bank, jnp.ones((b, kb), bool))
+  # large patch tokens, so that each bank token's attention over them is peaked
+  frames = (30.0 * jax.random.normal(k[3], (b, 6, d)), 30.0 * jax.random.normal(k[4], (b, 6, d)))
+  sel = selector.StepSelector(8, 40, 1, 2, locate=True, frame_grid=grid)
+  with pytest.raises(ValueError, match='finds the bank objects'):
+    sel.init(jax.random.key(1), *args)
+  variables = sel.init(jax.random.key(1), *args, locate_frames=frames)
+  plain_sel = selector.StepSelector(8, 40, 1, 2)
+  plain = {n: v for n, v in variables['params'].items() if not n.startswith('locate_')}
+  assert set(variables['params']) - set(plain) == {'locate_query', 'locate_key', 'locate_embed'}
+  want = plain_sel.apply({'params': plain}, *args)
+  got = sel.apply(variables, *args, locate_frames=frames)
+  for n in ('tokens', 'ref'):
+    np.testing.assert_allclose(np.asarray(got[n]), np.asarray(want[n]), atol=1e-5)
+  # Once its embedding has learned anything, a frame whose contents moved changes the choice.
+  kern = variables['params']['locate_embed']['kernel']
+  params = dict(variables['params'], locate_embed={'kernel': jax.random.normal(jax.random.key(9), kern.shape),
+                                                   'bias': variables['params']['locate_embed']['bias']})
+  a = sel.apply({'params': params}, *args, locate_frames=frames)
+  moved = sel.apply({'params': params}, *args, locate_frames=(jnp.roll(frames[0], 2, axis=1), frames[1]))
+  assert not np.allclose(np.asarray(a['ref']), np.asarray(moved['ref']), atol=1e-4)

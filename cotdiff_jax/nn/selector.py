@@ -29,6 +29,14 @@ prompt shows, and the prompt already says which bank slot that image is; matchin
 against every bank token through the fusion layers is lossy where objects look alike (the 8-task gpu
 selector names manipulate_old_neighbor's first object, the prompt's first image, in 0.50 of oracle
 steps, docs/training.md, session 53). 'ref' is then a log-probability over the slots.
+With locate (model config selector.locate) each bank object is also found in x_0 and in x_i: its bank token,
+projected, attends over each view's patch tokens of the frame (`locate_frames` = (V(x_0), V(x_i)), grid
+`frame_grid` = (views, h, w)), and the expected patch row and column and the peak attention of every view
+and both frames are embedded and added to the bank token (locate_features). Why: manipulate_old_neighbor's
+second step names the object that stood next to the first one at x_0, a relation between positions, and
+the 8-task gpu selector is at chance there (0.24 of oracle steps against 0.25 for a random one of the four
+left): pooled bank tokens carry no position, and S's tokens are trained for what moves, not for where
+things were.
 Memory is what the done head could not learn: at tiny and at the gpu preset it did not tell which of two
 like objects was already in the base (docs/results_cpu_tiny.md, session 51), which a receding-horizon
 loop knows from its own earlier steps. Its cost: a step that moved the wrong object still counts as done
@@ -67,9 +75,12 @@ class StepSelector(nn.Module):
   done_head: bool = False
   memory: bool = False
   copy_pointer: bool = False
+  locate: bool = False
+  frame_grid: tuple = ()   # (views, h, w) of V's patch tokens; needed by locate
 
   @nn.compact
-  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None, memory=None, prompt_ref=None):
+  def __call__(self, z_align, prompt, prompt_mask, bank, bank_mask, frames=None, memory=None, prompt_ref=None,
+               locate_frames=None):
     b, na, d = z_align.shape
     chex.assert_shape(prompt, (b, None, d))
     chex.assert_shape(bank, (b, None, d))
@@ -89,6 +100,13 @@ class StepSelector(nn.Module):
       chex.assert_shape(memory, (b, kb, 2))
       embed = self.param('memory_embed', nn.initializers.normal(0.02), (2, d), jnp.float32)
       bank = bank + memory.astype(jnp.float32) @ embed
+    if self.locate:
+      if locate_frames is None or len(self.frame_grid) != 3:
+        raise ValueError('this step selector finds the bank objects in x_0 and x_i (model config '
+                         'selector.locate): pass locate_frames = (V(x_0), V(x_i)) and frame_grid')
+      feats = locate_features(bank, locate_frames, self.frame_grid, d)
+      # zero init: a selector grown with locate starts as one without
+      bank = bank + nn.Dense(d, kernel_init=nn.initializers.zeros, name='locate_embed')(feats)
     q = jnp.broadcast_to(queries + seg[0], (b, self.length, d)).astype(dt)
     x = jnp.concatenate([q, (z_align + seg[1]).astype(dt), (prompt + seg[2]).astype(dt),
                          bank.astype(dt)], 1)
@@ -127,6 +145,36 @@ class StepSelector(nn.Module):
                              bank_mask, nn.Dense(1, dtype=dt, name='copy_gate')(qo)[..., 0].astype(jnp.float32))
     out['ref'] = jnp.where(bank_mask[:, None, :], ref, NEG)
     return out
+
+
+def patch_centres(h: int, w: int):
+  """f32 [h*w, 2]: each patch's (row, col) centre in [-1, 1], in V's row-major token order."""
+  r = (jnp.arange(h, dtype=jnp.float32) + 0.5) / h * 2 - 1
+  c = (jnp.arange(w, dtype=jnp.float32) + 0.5) / w * 2 - 1
+  return jnp.stack(jnp.meshgrid(r, c, indexing='ij'), -1).reshape(h * w, 2)
+
+
+def soft_locations(query, keys, grid):
+  """f32 [B, Kb, views, 3]: where each query (f32 [B, Kb, D]) looks in each view of a frame (keys f32
+  [B, views*h*w, D], grid (views, h, w)): the attention-weighted (row, col) patch centre and the peak
+  attention weight, the softmax taken over each view's patches alone."""
+  nv, h, w = grid
+  b, kb, d = query.shape
+  chex.assert_shape(keys, (b, nv * h * w, d))
+  att = jnp.einsum('bkd,bnd->bkn', query, keys).astype(jnp.float32) / jnp.sqrt(float(d))
+  att = jax.nn.softmax(att.reshape(b, kb, nv, h * w), -1)
+  where = att @ patch_centres(h, w)                                       # [B, Kb, views, 2]
+  return jnp.concatenate([where, att.max(-1, keepdims=True)], -1)
+
+
+def locate_features(bank, frames, grid, d: int):
+  """f32 [B, Kb, 2*views*3]: soft_locations of every bank token in x_0 and in x_i, flattened. Called inside
+  StepSelector's compact scope, so 'locate_query' and 'locate_key' (shared by both frames) are its."""
+  q = nn.Dense(d, name='locate_query')(bank.astype(jnp.float32))
+  key = nn.Dense(d, name='locate_key')
+  b, kb = bank.shape[:2]
+  found = [soft_locations(q, key(f.astype(jnp.float32)), grid).reshape(b, kb, -1) for f in frames]
+  return jnp.concatenate(found, -1)
 
 
 def copy_logits(queries, prompt_out, d: int, dtype):

@@ -48,9 +48,10 @@ def _base() -> ml_collections.ConfigDict:
   # also reads which bank objects the episode's earlier sub-prompts named (taught from the oracle's, carried
   # by the closed loop from its own choices); absent means False. copy_pointer: the object a sub-prompt
   # names may also be copied from the prompt's own image tokens, whose bank slots the prompt states
-  # (nn/selector.py); absent means False.
+  # (nn/selector.py); absent means False. locate: each bank object is found in x_0 and x_i by attention
+  # over V's patch tokens, and where it stands is added to its token; absent means False.
   c.selector = ml_collections.ConfigDict(dict(depth=0, length=8, frame_tokens=False, done_head=False,
-                                              memory=False, copy_pointer=False))
+                                              memory=False, copy_pointer=False, locate=False))
   c.unet = ml_collections.ConfigDict(dict(
       base=16, mults=(1, 3, 5, 5), num_res=1, attn_levels=(2, 3), heads=4, frame_concat=True, stem=2,
       # spatial_align: z_align also added on its patch grid at every down level (nn/unet.py); an absent
@@ -193,7 +194,7 @@ def validate_model_config(c: ml_collections.ConfigDict) -> None:
     bad('selector.depth', sel.get('depth'), 'an integer in [0, 4] (0 = no step selector)')
   if not isinstance(sel.get('length', 8), int) or not 4 <= sel.get('length', 8) <= 32:
     bad('selector.length', sel.get('length'), "an integer in [4, 32] (the env's subprompt_len)")
-  for flag in ('frame_tokens', 'done_head', 'memory', 'copy_pointer'):
+  for flag in ('frame_tokens', 'done_head', 'memory', 'copy_pointer', 'locate'):
     if not isinstance(sel.get(flag, False), bool):
       bad(f'selector.{flag}', sel.get(flag), 'True or False')
   aw = c.abstract.get('width', 0)
