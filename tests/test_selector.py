@@ -426,3 +426,37 @@ def test_locate_starts_as_the_selector_without_it_and_then_reads_where_things_st
   a = sel.apply({'params': params}, *args, locate_frames=frames)
   moved = sel.apply({'params': params}, *args, locate_frames=(jnp.roll(frames[0], 2, axis=1), frames[1]))
   assert not np.allclose(np.asarray(a['ref']), np.asarray(moved['ref']), atol=1e-4)
+
+
+def test_a_select_run_from_a_selector_release_keeps_its_head_or_starts_a_new_one_when_built_otherwise(tmp_path):
+  """init_from a released selector: the same selector switches continue its head; other switches (here
+  the copy pointer) get a fresh head on its other weights, and the run's notes say so."""
+  base = tiny(tmp_path / 'a')
+  _, old = T.pipeline_stage(base, 'select')
+  old.model.selector.memory = True
+  cfg_old = T.resolve(old)
+  shapes = jax.eval_shape(lambda: stages.init_params(models_lib.make_models(cfg_old), jax.random.key(3), 'select'))
+  leaves, tree = jax.tree.flatten(shapes)
+  rng = np.random.default_rng(1)
+  trained = tree.unflatten([rng.normal(0.0, 0.1, l.shape).astype(l.dtype) for l in leaves])
+  _fake_ckpt(tmp_path / 'ck', 'select', old, trained)
+  release.export(str(tmp_path / 'ck'), str(tmp_path / 'rel'), dtype='float32')
+
+  def start(copy_pointer):
+    _, c = T.pipeline_stage(tiny(tmp_path / f'b{copy_pointer}'), 'select')
+    c.model.selector.memory, c.model.selector.copy_pointer = True, copy_pointer
+    c.init_from = str(tmp_path / 'rel')
+    cfg = T.resolve(c)
+    models = models_lib.make_models(cfg)
+    return loop.init_stage_params(c, 'select', models, cfg, loop.stage_meta(c, 'select', cfg, c.per_device_batch))
+
+  same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y))
+                          for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+  params, _, notes = start(False)
+  assert same(params, trained) and 'init_from_selector_replaced' not in notes
+  params, trainable, notes = start(True)
+  assert notes['init_from_selector_replaced']['copy_pointer'] is False
+  assert {'copy_query', 'copy_key', 'copy_gate'} <= set(params['selector'])
+  assert not same(params['selector']['queries'], trained['selector']['queries'])
+  assert all(same(params[k], trained[k]) for k in trained if k != 'selector')
+  assert all(jax.tree.leaves(trainable['selector']))

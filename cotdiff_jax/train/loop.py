@@ -135,6 +135,11 @@ def _as_selector_start(old: dict, want: dict):
   return dict(old, model_config=drop(old)), dict(want, stage=stage, model_config=drop(want))
 
 
+def _selector_config(meta: dict) -> dict:
+  """A run's model config selector section, keys absent from older configs filled as they mean."""
+  return dict(models_lib.fill_absent(meta.get('model_config') or {}).get('selector') or {})
+
+
 def load_init_from(c, params, meta: dict):
   """(params, notes): the stage's tree replaced by the EMA weights of c.init_from, cast to the dtypes of
   the fresh tree (a bf16 release continues in fp32)."""
@@ -151,8 +156,12 @@ def load_init_from(c, params, meta: dict):
   old_cmp, want_cmp = _as_selector_start(old_cmp, want_cmp)
   free = lambda m: _without_free_model_fields(_env_without_version(m), other)
   checkpoint.check_compatible(free(old_cmp), free(want_cmp), init_from_fields(c))
-  if want.get('stage') == 'select' and 'selector' not in loaded:
-    loaded = dict(loaded, selector=jax.device_get(params['selector']))   # a new head on trained weights
+  fresh_head = want.get('stage') == 'select' and 'selector' in loaded and (
+      _selector_config(old) != _selector_config(want))
+  if want.get('stage') == 'select' and ('selector' not in loaded or fresh_head):
+    # A new head on trained weights; also where init_from's own head was built otherwise (other
+    # selector switches), since its parameters would not fit the one asked for.
+    loaded = dict(loaded, selector=jax.device_get(params['selector']))
   if switches:
     params = jax.tree.map(jnp.asarray, grow.grow_params(params, loaded, want['model_config'], switches))
   else:
@@ -164,6 +173,10 @@ def load_init_from(c, params, meta: dict):
                init_from_sha256=old.get('release_sha256'), steps_before=before)
   if switches:
     notes['init_from_grown'] = list(switches)
+  if fresh_head:
+    notes['init_from_selector_replaced'] = _selector_config(old)
+    print(f'[select] init_from {c.init_from}: its step selector was built with {_selector_config(old)}, this '
+          f'run asks for {_selector_config(want)}: a fresh head on its other weights', flush=True)
   # Examples, not steps, say how much data the weights saw: the run continued may use another batch.
   examples = release.examples_seen_by(old)
   if examples is not None:
