@@ -134,8 +134,13 @@ def main(argv):
           f"{r['episodes_per_second']} episodes/s on {' + '.join(out.get('pair_devices') or [base['device']])}")
   if _JSON.value:
     cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
-    if os.path.exists(partial.partial_path(_JSON.value)):
-      os.remove(partial.partial_path(_JSON.value))
+    part = partial.partial_path(_JSON.value)
+    others = partial.pairs_outside(part, c.tasks, c.seeds) if os.path.exists(part) and not _SWEEP.value else []
+    if others:
+      print(f'note: kept {part}: it also holds {others}, which this run did not evaluate '
+            '(`experiments.merge_evals` of it makes their JSON; --resume with them continues it)', flush=True)
+    elif os.path.exists(part):
+      os.remove(part)
     print(f'wrote {_JSON.value}')
 
 

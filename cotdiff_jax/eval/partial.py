@@ -65,6 +65,15 @@ def load(path: str, key: dict) -> dict:
   return got['pairs']
 
 
+def pairs_outside(path: str, tasks, seeds) -> list[str]:
+  """The pair keys a partial file holds beyond tasks x seeds: pairs of an earlier run over more tasks or
+  seeds, which a resumed run over fewer must not delete with the file."""
+  from cotdiff_jax import eval as evallib
+  with open(path) as f:
+    pairs = json.load(f)['pairs']
+  return sorted(set(pairs) - {evallib.pair_key(t, x) for t in tasks for x in seeds})
+
+
 def devices_of(pairs: dict, keys) -> dict:
   """{device description: number of the given pairs it ran}; 'unrecorded' for pairs saved without one."""
   out = {}
