@@ -206,12 +206,12 @@ class Planner(nn.Module):
     drop = jnp.zeros((x0.shape[0], len(guidance.COND_NAMES)), bool)
     scene = unet.scene_planes(bank_images, bank_mask, prompts.SCENE_BANK_INDEX)
     if self.selector is not None:
-      both = (self.vision(x0), self.vision(xi))
-      frames = both if model_option(self.cfg, 'selector.frame_tokens') else None
+      use_frames, use_locate = (model_option(self.cfg, f'selector.{k}') for k in ('frame_tokens', 'locate'))
+      both = (self.vision(x0), self.vision(xi)) if use_frames or use_locate else None
       memory = (jnp.zeros(bank_mask.shape + (2,), bool) if model_option(self.cfg, 'selector.memory')
                 else None)
-      self.select(za, ptok, pmask, bank_images, bank_mask, frames=frames, memory=memory, prompt_ref=img_ref,
-                  locate_frames=both if model_option(self.cfg, 'selector.locate') else None)
+      self.select(za, ptok, pmask, bank_images, bank_mask, frames=both if use_frames else None, memory=memory,
+                  prompt_ref=img_ref, locate_frames=both if use_locate else None)
     return self.mask_logits(za), self.denoise(x_t, t, xi, za, ptok, pmask, direction, drop, scene,
                                               layers.to_unit_range(x0))
 
@@ -362,16 +362,15 @@ class Models:
                          '(selector.memory_before) or a selector_context that carries it')
     else:
       memory = None
+    use_frames, use_locate = (model_option(self.cfg, f'selector.{k}') for k in ('frame_tokens', 'locate'))
     both = None
-    if model_option(self.cfg, 'selector.frame_tokens') or model_option(self.cfg, 'selector.locate'):
+    if use_frames or use_locate:
       v0 = (self._apply(params, x0, method=Planner.vision_tokens) if context is None else context.v0)
       both = (v0, self._apply(params, xi, method=Planner.vision_tokens))
     return self._apply(params, cond.z_align, cond.prompt_tokens, cond.prompt_mask, prompt.bank_images,
-                       prompt.bank_mask, through_align, bank,
-                       both if model_option(self.cfg, 'selector.frame_tokens') else None, memory,
+                       prompt.bank_mask, through_align, bank, both if use_frames else None, memory,
                        prompt.img_ref if model_option(self.cfg, 'selector.copy_pointer') else None,
-                       both if model_option(self.cfg, 'selector.locate') else None,
-                       method=Planner.select)
+                       both if use_locate else None, method=Planner.select)
 
   def select_subprompt(self, params, x0, xi, prompt: Prompt, context: EpisodeContext | None = None):
     """(tokens, img_ref, mask) [B, Ls]: the sub-prompt the step selector predicts for this step."""

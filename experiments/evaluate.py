@@ -135,7 +135,8 @@ def main(argv):
   if _JSON.value:
     cli.write_json(_JSON.value, json.loads(json.dumps(out, default=float)))
     part = partial.partial_path(_JSON.value)
-    others = partial.pairs_outside(part, c.tasks, c.seeds) if os.path.exists(part) and not _SWEEP.value else []
+    # done is what the partial file holds: what it was resumed from and every pair this run saved to it
+    others = [] if _SWEEP.value else partial.pairs_outside(done, c.tasks, c.seeds)
     if others:
       print(f'note: kept {part}: it also holds {others}, which this run did not evaluate '
             '(`experiments.merge_evals` of it makes their JSON; --resume with them continues it)', flush=True)

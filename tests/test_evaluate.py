@@ -205,8 +205,8 @@ def test_resumed_evaluation_equals_an_uninterrupted_one(setup, monkeypatch, tmp_
   cut = partial.as_evaluation(part)
   assert cut['tasks'] == ['rearrange'] and cut['pairs_dropped'] == ['same_shape/s0']
   # A resumed run over rearrange alone must keep the file for same_shape's pair (experiments.evaluate).
-  assert partial.pairs_outside(part, ['rearrange'], [0, 1, 2]) == ['same_shape/s0']
-  assert partial.pairs_outside(part, ['rearrange', 'same_shape'], [0, 1, 2]) == []
+  assert partial.pairs_outside(done, ['rearrange'], [0, 1, 2]) == ['same_shape/s0']
+  assert partial.pairs_outside(done, ['rearrange', 'same_shape'], [0, 1, 2]) == []
   assert cut['summary']['tasks']['rearrange'] == whole['summary']['tasks']['rearrange']
   assert cut['outcomes'] == whole['outcomes'][:3] and cut['pair_devices'] == {'machine A': 3}
   assert merge_evals.main([part, '--out', str(tmp_path / 'cut.json')]) == 0

@@ -65,12 +65,10 @@ def load(path: str, key: dict) -> dict:
   return got['pairs']
 
 
-def pairs_outside(path: str, tasks, seeds) -> list[str]:
-  """The pair keys a partial file holds beyond tasks x seeds: pairs of an earlier run over more tasks or
-  seeds, which a resumed run over fewer must not delete with the file."""
+def pairs_outside(pairs: dict, tasks, seeds) -> list[str]:
+  """The keys of `pairs` (a partial file's) beyond tasks x seeds: what a row of those leaves out, or the
+  pairs of an earlier run over more tasks or seeds, which a resumed run over fewer must not delete."""
   from cotdiff_jax import eval as evallib
-  with open(path) as f:
-    pairs = json.load(f)['pairs']
   return sorted(set(pairs) - {evallib.pair_key(t, x) for t in tasks for x in seeds})
 
 
@@ -102,5 +100,5 @@ def as_evaluation(path: str) -> dict:
   # A setting left out of the key was 0: say so, as a finished run's JSON does, so that the two merge.
   off = {k: 0.0 for k in DECODING_OFF_WHEN_ABSENT if k not in got['key']}
   return {**off, **got['key'], 'split': 'eval', 'tasks': whole, 'eval_seeds': seeds, 'from_partial': path,
-          'pairs_dropped': sorted(set(pairs) - set(keys)), 'pair_devices': devices_of(pairs, keys),
+          'pairs_dropped': pairs_outside(pairs, whole, seeds), 'pair_devices': devices_of(pairs, keys),
           **evallib.combine_pairs(pairs, whole, seeds)}

@@ -122,9 +122,7 @@ class StepSelector(nn.Module):
     nb = self.length + na + prompt.shape[1]
     qo, bo = x[:, :self.length], x[:, nb:nb + kb]
     words = nn.Dense(self.vocab_size, dtype=dt, name='word_head')(qo)
-    key = nn.Dense(d, dtype=dt, name='ref_query')(qo)
-    keys = nn.Dense(d, dtype=dt, name='ref_key')(bo)
-    ref = jnp.einsum('bld,bkd->blk', key, keys).astype(jnp.float32) / jnp.sqrt(float(d))
+    ref = attention_logits(qo, bo, d, dt, 'ref_query', 'ref_key')
     out = {'tokens': words.astype(jnp.float32)}
     if self.done_head:
       # Two layers, not one: 'already in the base' is no linear function of a bank token's appearance.
@@ -141,7 +139,8 @@ class StepSelector(nn.Module):
                          "pass the prompt's img_ref as prompt_ref")
       chex.assert_shape(prompt_ref, (b, None))
       po = x[:, self.length + na:self.length + na + prompt_ref.shape[1]]
-      ref = mix_copy_pointer(ref, copy_logits(qo, po, d, dt), prompt_ref, prompt_mask[:, :prompt_ref.shape[1]],
+      copy = attention_logits(qo, po, d, dt, 'copy_query', 'copy_key')
+      ref = mix_copy_pointer(ref, copy, prompt_ref, prompt_mask[:, :prompt_ref.shape[1]],
                              bank_mask, nn.Dense(1, dtype=dt, name='copy_gate')(qo)[..., 0].astype(jnp.float32))
     out['ref'] = jnp.where(bank_mask[:, None, :], ref, NEG)
     return out
@@ -177,12 +176,13 @@ def locate_features(bank, frames, grid, d: int):
   return jnp.concatenate(found, -1)
 
 
-def copy_logits(queries, prompt_out, d: int, dtype):
-  """f32 [B, Ls, L]: each sub-prompt position's attention logits over the prompt's positions. Called inside
-  StepSelector's compact scope, so its two Dense layers are the selector's ('copy_query', 'copy_key')."""
-  q = nn.Dense(d, dtype=dtype, name='copy_query')(queries)
-  k = nn.Dense(d, dtype=dtype, name='copy_key')(prompt_out)
-  return jnp.einsum('bld,bjd->blj', q, k).astype(jnp.float32) / jnp.sqrt(float(d))
+def attention_logits(queries, keys, d: int, dtype, query_name: str, key_name: str):
+  """f32 [B, Lq, Lk]: scaled dot products of projected queries [B, Lq, D] and keys [B, Lk, D] (the
+  pointer over the bank tokens, the copy over the prompt's). Called inside StepSelector's compact scope,
+  so the two Dense layers, named as given, are the selector's."""
+  q = nn.Dense(d, dtype=dtype, name=query_name)(queries)
+  k = nn.Dense(d, dtype=dtype, name=key_name)(keys)
+  return jnp.einsum('bld,bkd->blk', q, k).astype(jnp.float32) / jnp.sqrt(float(d))
 
 
 def slot_log_probs_from_prompt(copy, prompt_ref, prompt_mask, bank_mask):
@@ -192,10 +192,9 @@ def slot_log_probs_from_prompt(copy, prompt_ref, prompt_mask, bank_mask):
   kb = bank_mask.shape[1]
   shows = ((prompt_ref[..., None] == jnp.arange(kb)) & prompt_mask[..., None]
            & bank_mask[:, None, :])                                          # [B, L, Kb]
-  any_image = shows.any((1, 2))
   logp = jax.nn.log_softmax(jnp.where(shows.any(-1)[:, None, :], copy, NEG), -1)   # over prompt images
   per_slot = jax.nn.logsumexp(logp[..., None] + jnp.where(shows, 0.0, NEG)[:, None], axis=2)
-  return jnp.where(any_image[:, None, None] & shows.any(1)[:, None, :], per_slot, NEG)
+  return jnp.where(shows.any(1)[:, None, :], per_slot, NEG)
 
 
 def mix_copy_pointer(ref, copy, prompt_ref, prompt_mask, bank_mask, gate):

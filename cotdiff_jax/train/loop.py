@@ -156,8 +156,8 @@ def load_init_from(c, params, meta: dict):
   old_cmp, want_cmp = _as_selector_start(old_cmp, want_cmp)
   free = lambda m: _without_free_model_fields(_env_without_version(m), other)
   checkpoint.check_compatible(free(old_cmp), free(want_cmp), init_from_fields(c))
-  fresh_head = want.get('stage') == 'select' and 'selector' in loaded and (
-      _selector_config(old) != _selector_config(want))
+  old_sel, want_sel = _selector_config(old), _selector_config(want)
+  fresh_head = want.get('stage') == 'select' and 'selector' in loaded and old_sel != want_sel
   if want.get('stage') == 'select' and ('selector' not in loaded or fresh_head):
     # A new head on trained weights; also where init_from's own head was built otherwise (other
     # selector switches), since its parameters would not fit the one asked for.
@@ -174,9 +174,9 @@ def load_init_from(c, params, meta: dict):
   if switches:
     notes['init_from_grown'] = list(switches)
   if fresh_head:
-    notes['init_from_selector_replaced'] = _selector_config(old)
-    print(f'[select] init_from {c.init_from}: its step selector was built with {_selector_config(old)}, this '
-          f'run asks for {_selector_config(want)}: a fresh head on its other weights', flush=True)
+    notes['init_from_selector_replaced'] = old_sel
+    print(f'[select] init_from {c.init_from}: its step selector was built with {old_sel}, this '
+          f'run asks for {want_sel}: a fresh head on its other weights', flush=True)
   # Examples, not steps, say how much data the weights saw: the run continued may use another batch.
   examples = release.examples_seen_by(old)
   if examples is not None:
